@@ -1,0 +1,19 @@
+# Installs into the active Python (the environment that holds nuplan-devkit, if any): no private venv.
+PYTHON ?= python3
+# The CPU build that installs from this machine's disk; a plain `pip install torch` would pull a multi-GB CUDA build.
+TORCH_SPEC ?= torch==2.13.0
+
+.PHONY: install test lint bench
+
+install:
+	@$(PYTHON) -c "import torch" 2>/dev/null || $(PYTHON) -m pip install "$(TORCH_SPEC)"
+	$(PYTHON) -m pip install -e ".[dev]"
+
+test:
+	$(PYTHON) -m pytest -q
+
+lint:
+	$(PYTHON) -m ruff check .
+
+bench:
+	$(PYTHON) -m nuplan_te_planner.benchmarks.model_bench

@@ -1,0 +1,3 @@
+"""nuplan_te_planner: GameFormer with Trajectory Entropy gating as a nuPlan planner."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,162 @@
+"""Forward latency and FLOPs of GameFormer, gate off and on (``make bench``).
+
+For each device (CPU, and CUDA when present) and batch size (1 and 16) it runs three settings on scenes with 20 real
+neighbours (ego + 10 decoded), 40 lanes, 3 crosswalks and 5 route lanes:
+
+* ``gate off``: GameFormer as published;
+* ``gate [30, 28]``: the paper's Test14-random thresholds;
+* ``half frozen``: T^0 = the median level-0 TE of the decoded neighbours, T^1 = -inf, so that half of them are frozen
+  after level 0 (the figure the project's issue asks for).
+
+It prints the median forward time over ``--runs`` runs after warm-up, the 90th percentile, FLOPs per forward
+(``torch.utils.flop_counter``, whole model and decoder only), the agent-decodes per scene, and ratios against gate off.
+Weights are random (``torch.manual_seed(0)``) unless ``--checkpoint`` is given: FLOPs and time do not depend on the
+weights, only on who is frozen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from dataclasses import dataclass
+from functools import partial
+from typing import Callable, Dict, List, Optional
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from nuplan_te_planner.benchmarks.inputs import random_inputs
+from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
+
+
+@dataclass
+class Row:
+    device: str
+    batch: int
+    setting: str
+    median_ms: float
+    p90_ms: float
+    gflops: float
+    decoder_gflops: float
+    decodes_per_scene: float
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_ms(fn: Callable[[], object], device: torch.device, warmup: int, runs: int) -> List[float]:
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    samples = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        samples.append((time.perf_counter() - start) * 1000.0)
+    return samples
+
+
+def flops(fn: Callable[[], object]) -> int:
+    counter = FlopCounterMode(display=False)
+    with counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def half_frozen_threshold(model: GameFormer, inputs: Dict[str, torch.Tensor]) -> float:
+    model.set_gate(None)
+    with torch.inference_mode():
+        out, _ = model(inputs)
+    neighbours = out["agent_valid"].clone()
+    neighbours[:, 0] = False
+    return float(out["level_0_entropy"][neighbours].median().item())
+
+
+def bench_device(model: GameFormer, device: torch.device, batches: List[int], warmup: int, runs: int) -> List[Row]:
+    model = model.to(device)
+    rows: List[Row] = []
+    for batch in batches:
+        inputs = {k: v.to(device) for k, v in random_inputs(batch=batch, neighbors=(20,), seed=batch).items()}
+        settings: Dict[str, Optional[GateConfig]] = {
+            "gate off": None,
+            "gate [30, 28]": GateConfig(thresholds=(30.0, 28.0)),
+            "half frozen": GateConfig(thresholds=(half_frozen_threshold(model, inputs), -float("inf"))),
+        }
+        for name, gate in settings.items():
+            model.set_gate(gate)
+            with torch.inference_mode():
+                out, _ = model(inputs)
+                encoded = model.encoder(inputs)
+                forward = partial(model, inputs)
+                total = flops(forward)
+                decoder = flops(partial(model.decoder, encoded))
+                samples = time_ms(forward, device, warmup, runs)
+            rows.append(
+                Row(
+                    device=device.type,
+                    batch=batch,
+                    setting=name,
+                    median_ms=statistics.median(samples),
+                    p90_ms=sorted(samples)[max(0, int(0.9 * len(samples)) - 1)],
+                    gflops=total / 1e9 / batch,
+                    decoder_gflops=decoder / 1e9 / batch,
+                    decodes_per_scene=float(out["agent_decodes"].float().mean().item()),
+                )
+            )
+    model.set_gate(None)
+    return rows
+
+
+def print_table(rows: List[Row]) -> None:
+    header = (
+        f"{'device':6} {'batch':>5} {'setting':14} {'median ms':>10} {'p90 ms':>8} {'GFLOPs/scene':>12} "
+        f"{'dec GFLOPs':>10} {'decodes':>7} {'time x':>7} {'dec FLOPs x':>11}"
+    )
+    print(header)
+    print("-" * len(header))
+    base = {(r.device, r.batch): r for r in rows if r.setting == "gate off"}
+    for r in rows:
+        b = base[(r.device, r.batch)]
+        print(
+            f"{r.device:6} {r.batch:5d} {r.setting:14} {r.median_ms:10.2f} {r.p90_ms:8.2f} {r.gflops:12.3f} "
+            f"{r.decoder_gflops:10.3f} {r.decodes_per_scene:7.1f} {r.median_ms / b.median_ms:7.2f} "
+            f"{r.decoder_gflops / b.decoder_gflops:11.2f}"
+        )
+    print("\nratios are against 'gate off' on the same device and batch (x < 1: cheaper)")
+    for (device, batch), b in base.items():
+        half = next(r for r in rows if r.device == device and r.batch == batch and r.setting == "half frozen")
+        print(
+            f"{device} batch {batch}: half frozen saves {100 * (1 - half.decoder_gflops / b.decoder_gflops):.1f}% "
+            f"of the decoder FLOPs and {100 * (1 - half.median_ms / b.median_ms):.1f}% of the forward time"
+        )
+
+
+def main(argv: Optional[List[str]] = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", type=int, default=50)
+    parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 16])
+    parser.add_argument("--checkpoint", default=None, help="a GameFormer-Planner state dict (default: random weights)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = load_gameformer(args.checkpoint) if args.checkpoint else GameFormer().eval()
+    devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
+    print(
+        f"torch {torch.__version__}, CPU threads {torch.get_num_threads()}, devices: "
+        + ", ".join(torch.cuda.get_device_name(0) if d.type == "cuda" else "cpu" for d in devices)
+    )
+    rows: List[Row] = []
+    for device in devices:
+        rows += bench_device(model, device, args.batches, args.warmup, args.runs)
+    print_table(rows)
+
+
+if __name__ == "__main__":
+    main()

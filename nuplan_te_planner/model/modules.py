@@ -1,0 +1,209 @@
+"""Building blocks of GameFormer, with GameFormer-Planner's parameter names and shapes.
+
+Every module here computes what the module of the same name in GameFormer-Planner computes, but batched: agents and
+modes are flattened into one call instead of a Python loop over agents. Shapes use
+``B`` batch, ``N`` decoded agents (ego first), ``M`` modes, ``T`` future steps, ``S`` scene tokens, ``D`` = 256.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+#: Future horizon of GameFormer-Planner's heads: 80 steps of 0.1 s.
+FUTURE_STEPS = 80
+#: Time step of the predicted trajectories [s].
+FUTURE_DT_S = 0.1
+#: Map polylines are pooled over segments of this many points.
+MAP_SEGMENT_POINTS = 10
+
+
+def multihead_attention(
+    mha: nn.MultiheadAttention,
+    query: torch.Tensor,
+    key_value: Optional[torch.Tensor] = None,
+    blocked: Optional[torch.Tensor] = None,
+) -> torch.Tensor:
+    """``nn.MultiheadAttention``'s arithmetic with its own weights, through ``scaled_dot_product_attention``.
+
+    :param query: ``(B, L, D)``; ``key_value``: ``(B, S, D)``, or None for self-attention.
+    :param blocked: bool, broadcastable to ``(B, L, S)``: True where a query may not attend to a key (padding keys are
+        ``blocked[:, None, :]``). torch's own module takes a slow masked-softmax path for such masks on CPU.
+    :return: ``(B, L, D)``.
+    """
+    d = query.shape[-1]
+    heads = mha.num_heads
+    if key_value is None:
+        q, k, v = F.linear(query, mha.in_proj_weight, mha.in_proj_bias).chunk(3, dim=-1)
+    else:
+        q = F.linear(query, mha.in_proj_weight[:d], mha.in_proj_bias[:d])
+        k, v = F.linear(key_value, mha.in_proj_weight[d:], mha.in_proj_bias[d:]).chunk(2, dim=-1)
+    b, length = query.shape[:2]
+
+    def split(x: torch.Tensor) -> torch.Tensor:
+        return x.reshape(b, -1, heads, d // heads).transpose(1, 2)
+
+    allowed = None if blocked is None else ~blocked.unsqueeze(1)
+    out = F.scaled_dot_product_attention(
+        split(q), split(k), split(v), attn_mask=allowed, dropout_p=mha.dropout if mha.training else 0.0
+    )
+    return mha.out_proj(out.transpose(1, 2).reshape(b, length, d))
+
+
+def transformer_encoder_layer(
+    layer: nn.TransformerEncoderLayer, x: torch.Tensor, padding: torch.Tensor
+) -> torch.Tensor:
+    """One post-norm ``nn.TransformerEncoderLayer`` step on ``(B, S, D)`` tokens with a ``(B, S)`` padding mask."""
+    x = layer.norm1(x + layer.dropout1(multihead_attention(layer.self_attn, x, None, padding[:, None, :])))
+    return layer.norm2(x + layer.dropout2(layer.linear2(layer.dropout(layer.activation(layer.linear1(x))))))
+
+
+class PositionalEncoding(nn.Module):
+    """Sinusoidal positional encoding added to each polyline point, buffer ``pe`` of shape ``(1, max_len, d_model)``."""
+
+    def __init__(self, d_model: int = 256, dropout: float = 0.1, max_len: int = 100) -> None:
+        super().__init__()
+        position = torch.arange(max_len).unsqueeze(1)
+        div_term = torch.exp(torch.arange(0, d_model, 2) * (-math.log(10000.0) / d_model))
+        pe = torch.zeros(max_len, 1, d_model)
+        pe[:, 0, 0::2] = torch.sin(position * div_term)
+        pe[:, 0, 1::2] = torch.cos(position * div_term)
+        self.register_buffer("pe", pe.permute(1, 0, 2))
+        self.dropout = nn.Dropout(p=dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.dropout(x + self.pe)
+
+
+class AgentEncoder(nn.Module):
+    """Two-layer LSTM over an agent's history; returns the last hidden output. ``(B, T, F) -> (B, D)``."""
+
+    def __init__(self, agent_dim: int) -> None:
+        super().__init__()
+        self.motion = nn.LSTM(agent_dim, 256, 2, batch_first=True)
+
+    def forward(self, history: torch.Tensor) -> torch.Tensor:
+        encoded, _ = self.motion(history)
+        return encoded[:, -1]
+
+
+class VectorMapEncoder(nn.Module):
+    """Point-net over polyline points, max-pooled over segments of 10 points.
+
+    ``(B, E, P, F) -> (B, E * P / 10, D)`` encodings and a ``(B, E * P / 10)`` padding mask. As in GameFormer-Planner, a
+    segment is padding when *any* of its points has an x coordinate of exactly 0.
+    """
+
+    def __init__(self, map_dim: int, map_len: int) -> None:
+        super().__init__()
+        self.point_net = nn.Sequential(
+            nn.Linear(map_dim, 64), nn.ReLU(), nn.Linear(64, 128), nn.ReLU(), nn.Linear(128, 256)
+        )
+        self.position_encode = PositionalEncoding(max_len=map_len)
+
+    def forward(self, polylines: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        b, e, p, _ = polylines.shape
+        encoded = self.position_encode(self.point_net(polylines))  # (B, E, P, D)
+        segments = p // MAP_SEGMENT_POINTS
+        encoded = encoded.reshape(b, e, segments, MAP_SEGMENT_POINTS, -1).amax(dim=3).reshape(b, e * segments, -1)
+        point_is_padding = torch.eq(polylines[..., 0], 0)
+        mask = point_is_padding.reshape(b, e, segments, MAP_SEGMENT_POINTS).any(dim=-1).reshape(b, e * segments)
+        return encoded, mask
+
+
+class FutureEncoder(nn.Module):
+    """Encodes each mode's future: ``(..., M, T, 2)`` positions and ``(..., 2)`` current position -> ``(..., M, D)``.
+
+    Each point becomes (x, y, heading, vx, vy) from finite differences at 0.1 s, goes through an MLP, and is max-pooled
+    over time.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(5, 64), nn.ReLU(), nn.Linear(64, 256))
+
+    @staticmethod
+    def state_process(trajectories_xy: torch.Tensor, current_xy: torch.Tensor) -> torch.Tensor:
+        start = current_xy[..., None, None, :2].expand(*trajectories_xy.shape[:-2], 1, 2)
+        dxy = torch.diff(torch.cat([start, trajectories_xy], dim=-2), dim=-2)
+        velocity = dxy / FUTURE_DT_S
+        theta = torch.atan2(dxy[..., 1], dxy[..., 0].clamp(min=1e-6)).unsqueeze(-1)
+        return torch.cat([trajectories_xy, theta, velocity], dim=-1)
+
+    def forward(self, trajectories_xy: torch.Tensor, current_xy: torch.Tensor) -> torch.Tensor:
+        states = self.state_process(trajectories_xy, current_xy)
+        return self.mlp(states.detach()).amax(dim=-2)
+
+
+class GMMPredictor(nn.Module):
+    """Gaussian head: ``(..., D) -> (..., 80, 4)`` (mu_x, mu_y, log_sigma_x, log_sigma_y) and ``(...)`` score logits."""
+
+    def __init__(self, modalities: int = 6) -> None:
+        super().__init__()
+        self.modalities = modalities
+        self._future_len = FUTURE_STEPS
+        self.gaussian = nn.Sequential(
+            nn.Linear(256, 512), nn.ELU(), nn.Dropout(0.1), nn.Linear(512, self._future_len * 4)
+        )
+        self.score = nn.Sequential(nn.Linear(256, 64), nn.ELU(), nn.Linear(64, 1))
+
+    def forward(self, content: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        trajectory = self.gaussian(content).reshape(*content.shape[:-1], self._future_len, 4)
+        return trajectory, self.score(content).squeeze(-1)
+
+
+class SelfTransformer(nn.Module):
+    """Post-norm self-attention block with residuals (GameFormer's interaction encoder)."""
+
+    def __init__(self, heads: int = 8, dim: int = 256, dropout: float = 0.1) -> None:
+        super().__init__()
+        self.self_attention = nn.MultiheadAttention(dim, heads, dropout, batch_first=True)
+        self.norm_1 = nn.LayerNorm(dim)
+        self.norm_2 = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(
+            nn.Linear(dim, dim * 4), nn.GELU(), nn.Dropout(dropout), nn.Linear(dim * 4, dim), nn.Dropout(dropout)
+        )
+
+    def forward(self, inputs: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+        blocked = None if mask is None else mask[:, None, :]
+        attended = self.norm_1(multihead_attention(self.self_attention, inputs, None, blocked) + inputs)
+        return self.norm_2(self.ffn(attended) + attended)
+
+
+class CrossTransformer(nn.Module):
+    """GameFormer's cross-attention block: ``norm_2(ffn(x) + x)`` with ``x = norm_1(attention(query, key, value))``.
+
+    Note that, as in GameFormer-Planner, the attention output has no residual connection to the query. The block is
+    split in :meth:`attend` (needs the scene's keys) and :meth:`feed_forward` (per token), so that the gated decoder can
+    run the per-token part on the active agents only.
+    """
+
+    def __init__(self, heads: int = 8, dim: int = 256, dropout: float = 0.1) -> None:
+        super().__init__()
+        self.cross_attention = nn.MultiheadAttention(dim, heads, dropout, batch_first=True)
+        self.norm_1 = nn.LayerNorm(dim)
+        self.norm_2 = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(
+            nn.Linear(dim, dim * 4), nn.GELU(), nn.Dropout(dropout), nn.Linear(dim * 4, dim), nn.Dropout(dropout)
+        )
+
+    def attend(
+        self, query: torch.Tensor, key_value: torch.Tensor, blocked: Optional[torch.Tensor] = None
+    ) -> torch.Tensor:
+        """``(B, L, D)`` queries over ``(B, S, D)`` keys; ``blocked`` broadcasts to ``(B, L, S)``, True = forbidden."""
+        return multihead_attention(self.cross_attention, query, key_value, blocked)
+
+    def feed_forward(self, attended: torch.Tensor) -> torch.Tensor:
+        attended = self.norm_1(attended)
+        return self.norm_2(self.ffn(attended) + attended)
+
+    def forward(
+        self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, mask: Optional[torch.Tensor] = None
+    ) -> torch.Tensor:
+        if key is not value:
+            raise ValueError("CrossTransformer attends with key == value, as every GameFormer call does")
+        return self.feed_forward(self.attend(query, key, None if mask is None else mask[:, None, :]))
