@@ -135,8 +135,11 @@ class FutureEncoder(nn.Module):
         return torch.cat([trajectories_xy, theta, velocity], dim=-1)
 
     def forward(self, trajectories_xy: torch.Tensor, current_xy: torch.Tensor) -> torch.Tensor:
-        states = self.state_process(trajectories_xy, current_xy)
-        return self.mlp(states.detach()).amax(dim=-2)
+        states = self.state_process(trajectories_xy, current_xy).detach()
+        hidden = self.mlp[1](self.mlp[0](states))  # (..., M, T, 64)
+        output_layer = self.mlp[2]
+        # max_t(W h_t + b) == max_t(W h_t) + b: adding the bias after the max pool skips broadcasting it over 80 steps
+        return torch.matmul(hidden, output_layer.weight.T).amax(dim=-2) + output_layer.bias
 
 
 class GMMPredictor(nn.Module):
