@@ -169,7 +169,6 @@ class FeatureBuilder:
         self.config = config
 
     def build(self, scene: Scene) -> GameFormerFeatures:
-        cfg = self.config
         anchor = scene.ego.current_pose
         ego = self._ego(scene, anchor)
         neighbors, neighbor_index = self._neighbors(scene, anchor)
@@ -182,7 +181,6 @@ class FeatureBuilder:
             "route_lanes": route,
         }
         tokens = tuple(scene.agents.track_tokens[i] for i in neighbor_index if i >= 0)
-        assert all(v.shape[0] > 0 for v in arrays.values()) and len(neighbor_index) == cfg.num_neighbors
         return GameFormerFeatures(arrays, neighbor_index, tokens)
 
     def _ego(self, scene: Scene, anchor: np.ndarray) -> np.ndarray:

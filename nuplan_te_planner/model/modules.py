@@ -159,17 +159,27 @@ class GMMPredictor(nn.Module):
         return trajectory, self.score(content).squeeze(-1)
 
 
-class SelfTransformer(nn.Module):
-    """Post-norm self-attention block with residuals (GameFormer's interaction encoder)."""
+class _AttentionBlock(nn.Module):
+    """An attention layer named ``attention_name`` followed by ``norm_1``, ``norm_2`` and a GELU ``ffn`` (the
+    parameter names of GameFormer-Planner's transformer blocks)."""
 
-    def __init__(self, heads: int = 8, dim: int = 256, dropout: float = 0.1) -> None:
+    def __init__(self, attention_name: str, heads: int, dim: int, dropout: float) -> None:
         super().__init__()
-        self.self_attention = nn.MultiheadAttention(dim, heads, dropout, batch_first=True)
+        self.add_module(attention_name, nn.MultiheadAttention(dim, heads, dropout, batch_first=True))
         self.norm_1 = nn.LayerNorm(dim)
         self.norm_2 = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(
             nn.Linear(dim, dim * 4), nn.GELU(), nn.Dropout(dropout), nn.Linear(dim * 4, dim), nn.Dropout(dropout)
         )
+
+
+class SelfTransformer(_AttentionBlock):
+    """Post-norm self-attention block with residuals (GameFormer's interaction encoder)."""
+
+    self_attention: nn.MultiheadAttention
+
+    def __init__(self, heads: int = 8, dim: int = 256, dropout: float = 0.1) -> None:
+        super().__init__("self_attention", heads, dim, dropout)
 
     def forward(self, inputs: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
         blocked = None if mask is None else mask[:, None, :]
@@ -177,7 +187,7 @@ class SelfTransformer(nn.Module):
         return self.norm_2(self.ffn(attended) + attended)
 
 
-class CrossTransformer(nn.Module):
+class CrossTransformer(_AttentionBlock):
     """GameFormer's cross-attention block: ``norm_2(ffn(x) + x)`` with ``x = norm_1(attention(query, key, value))``.
 
     Note that, as in GameFormer-Planner, the attention output has no residual connection to the query. The block is
@@ -185,14 +195,10 @@ class CrossTransformer(nn.Module):
     run the per-token part on the active agents only.
     """
 
+    cross_attention: nn.MultiheadAttention
+
     def __init__(self, heads: int = 8, dim: int = 256, dropout: float = 0.1) -> None:
-        super().__init__()
-        self.cross_attention = nn.MultiheadAttention(dim, heads, dropout, batch_first=True)
-        self.norm_1 = nn.LayerNorm(dim)
-        self.norm_2 = nn.LayerNorm(dim)
-        self.ffn = nn.Sequential(
-            nn.Linear(dim, dim * 4), nn.GELU(), nn.Dropout(dropout), nn.Linear(dim * 4, dim), nn.Dropout(dropout)
-        )
+        super().__init__("cross_attention", heads, dim, dropout)
 
     def attend(
         self, query: torch.Tensor, key_value: torch.Tensor, blocked: Optional[torch.Tensor] = None
