@@ -73,12 +73,16 @@ class Encoder(nn.Module):
         b, a, t, f = neighbors.shape
         actors = torch.cat([ego[:, None, :, :5], neighbors[..., :5]], dim=1)  # (B, 1 + A, T, 5)
 
-        encoded_ego = self.ego_encoder(ego)
-        encoded_neighbors = self.agent_encoder(neighbors.reshape(b * a, t, f)).reshape(b, a, -1)
-        encoded_actors = torch.cat([encoded_ego[:, None], encoded_neighbors], dim=1)
         actors_mask = torch.eq(actors[:, :, -1].sum(-1), 0)
         if self.ego_always_valid:
             actors_mask[:, 0] = False
+        encoded_ego = self.ego_encoder(ego)
+        # Padding neighbours are masked out of every attention, so their encodings are never read: skip their LSTM.
+        real = ~actors_mask[:, 1:]
+        encoded_neighbors = encoded_ego.new_zeros((b, a, encoded_ego.shape[-1]))
+        if bool(real.any()):
+            encoded_neighbors[real] = self.agent_encoder(neighbors[real])
+        encoded_actors = torch.cat([encoded_ego[:, None], encoded_neighbors], dim=1)
 
         encoded_lanes, lanes_mask = self.lane_encoder(inputs["map_lanes"])
         encoded_crosswalks, crosswalks_mask = self.crosswalk_encoder(inputs["map_crosswalks"])
