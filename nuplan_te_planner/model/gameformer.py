@@ -70,7 +70,7 @@ class Encoder(nn.Module):
     def forward(self, inputs: Tensors) -> Tensors:
         ego = inputs["ego_agent_past"]  # (B, T, 7)
         neighbors = inputs["neighbor_agents_past"]  # (B, A, T, 11)
-        b, a, t, f = neighbors.shape
+        b, a = neighbors.shape[:2]
         actors = torch.cat([ego[:, None, :, :5], neighbors[..., :5]], dim=1)  # (B, 1 + A, T, 5)
 
         actors_mask = torch.eq(actors[:, :, -1].sum(-1), 0)
