@@ -17,3 +17,4 @@ lint:
 
 bench:
 	$(PYTHON) -m nuplan_te_planner.benchmarks.model_bench
+	$(PYTHON) -m nuplan_te_planner.benchmarks.planner_bench

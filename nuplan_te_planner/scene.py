@@ -113,12 +113,15 @@ class EgoHistory:
     :param velocity_body: ``(T, 2)`` rear-axle velocity [m/s] in the ego's own body frame at that time
         (longitudinal, lateral), as nuPlan's ``rear_axle_velocity_2d``.
     :param acceleration_body: ``(T, 2)`` rear-axle acceleration [m/s^2], body frame, as ``rear_axle_acceleration_2d``.
+    :param steering_angle: optional ``(T,)`` front tyre steering angle [rad] (nuPlan's ``tire_steering_angle``);
+        where None the controller estimates it from the yaw rate.
     """
 
     time_s: np.ndarray
     pose: np.ndarray
     velocity_body: np.ndarray
     acceleration_body: np.ndarray
+    steering_angle: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         time_s = np.asarray(self.time_s, dtype=np.float64)
@@ -133,6 +136,11 @@ class EgoHistory:
             )
         if np.any(np.diff(time_s) <= 0):
             raise ValueError("ego history timestamps must increase")
+        if self.steering_angle is not None:
+            steering = np.asarray(self.steering_angle, dtype=np.float64).reshape(-1)
+            if len(steering) != n:
+                raise ValueError(f"ego steering_angle must have {n} entries, got {len(steering)}")
+            object.__setattr__(self, "steering_angle", steering)
         for name, value in (
             ("time_s", time_s),
             ("pose", pose),
@@ -223,6 +231,9 @@ class LaneSet:
     :param speed_limit_mps: ``(E,)`` [m/s], NaN where unknown.
     :param roadblock_ids: ``E`` id of the roadblock (lane group) or roadblock connector holding each element.
     :param polygons: optional exterior rings of the lane polygons (for the scorer), same order.
+    :param successor_ids: optional, per element the ids of the elements it leads into (nuPlan's outgoing edges).
+        Where it is None the scorer infers connectivity from the geometry (an element whose first centreline point
+        lies within 0.5 m of another's last point, heading within 45 degrees, follows it).
     """
 
     ids: Tuple[str, ...]
@@ -233,6 +244,7 @@ class LaneSet:
     speed_limit_mps: np.ndarray
     roadblock_ids: Tuple[str, ...]
     polygons: Optional[PolylineSet] = None
+    successor_ids: Optional[Tuple[Tuple[str, ...], ...]] = None
 
     def __post_init__(self) -> None:
         e = len(self.centerlines)
@@ -245,6 +257,10 @@ class LaneSet:
             raise ValueError("traffic_light values must be TrafficLightStatus values")
         if self.polygons is not None and len(self.polygons) != e:
             raise ValueError("lane polygons must match the centerlines one to one")
+        if self.successor_ids is not None:
+            if len(self.successor_ids) != e:
+                raise ValueError(f"successor_ids must hold one tuple per element ({e}), got {len(self.successor_ids)}")
+            object.__setattr__(self, "successor_ids", tuple(tuple(str(i) for i in s) for s in self.successor_ids))
         for name, value in (
             ("ids", ids),
             ("roadblock_ids", roadblocks),

@@ -1,0 +1,302 @@
+"""nuPlan's two-stage ego controller (LQR tracker + kinematic bicycle), vectorised over candidate trajectories.
+
+This reproduces ``nuplan/planning/simulation/controller/tracker/lqr.py``, ``tracker_utils.py`` and
+``motion_model/kinematic_bicycle.py`` for the case the scorer needs: ``C`` candidate reference trajectories, each
+sampled at the tracker's discretisation time from the current time on, tracked for ``H`` steps as if the planner
+returned the same trajectory at every step (what nuPlan's tracker does when the plan does not change).
+
+Per step and candidate, as nuPlan:
+
+* The reference velocity and curvature profiles come from the two regularised least-squares fits over the whole
+  reference (jerk penalty 1e-4, curvature-rate penalty 1e-2). Both fits are batched: the velocity fit's normal matrix
+  does not depend on the headings (each row block is a unit vector times a constant row), so it is factorised once;
+  the curvature fit's normal matrix is ``L^T diag(v^2) L`` with the same ``L`` and is solved per candidate.
+* Longitudinal LQR on the velocity ``tracking_horizon`` steps ahead, lateral LQR on (lateral error, heading error,
+  steering angle) over the linear time-varying model, whose ``tracking_horizon``-step transition is evaluated in
+  closed form (the per-step matrices are unit upper triangular). Below ``stopping_velocity`` with a stopping reference,
+  the proportional stopping controller.
+* The kinematic bicycle with first-order lags on acceleration (0.2 s) and steering angle (0.05 s), steering clipped
+  to +-pi/3, Euler integration at the rear axle.
+
+All quantities are SI: metres, seconds, radians; poses are rear-axle (x, y, heading) in the global frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Tuple
+
+import numpy as np
+
+from nuplan_te_planner.control.vehicle import PACIFICA, VehicleParameters
+
+
+@dataclass(frozen=True)
+class LQRConfig:
+    """nuPlan's ``lqr_tracker.yaml``."""
+
+    q_longitudinal: float = 10.0
+    r_longitudinal: float = 1.0
+    q_lateral: Tuple[float, float, float] = (1.0, 10.0, 0.0)
+    r_lateral: float = 1.0
+    discretization_time_s: float = 0.1
+    tracking_horizon: int = 10
+    jerk_penalty: float = 1e-4
+    curvature_rate_penalty: float = 1e-2
+    stopping_proportional_gain: float = 0.5
+    stopping_velocity_mps: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.tracking_horizon < 2:
+            raise ValueError("tracking_horizon must be at least 2 (nuPlan's LQR needs it)")
+        if not (self.discretization_time_s > 0 and self.jerk_penalty > 0 and self.curvature_rate_penalty > 0):
+            raise ValueError("discretization time and both penalties must be positive")
+
+
+@dataclass(frozen=True)
+class BicycleConfig:
+    """nuPlan's ``KinematicBicycleModel`` defaults."""
+
+    max_steering_angle_rad: float = np.pi / 3
+    accel_time_constant_s: float = 0.2
+    steering_angle_time_constant_s: float = 0.05
+
+
+@dataclass(frozen=True)
+class EgoDynamicState:
+    """The ego's current state as the controller sees it (rear axle, global frame).
+
+    :param pose: ``(3,)`` x [m], y [m], heading [rad].
+    :param speed_mps: longitudinal rear-axle velocity [m/s].
+    :param acceleration_mps2: longitudinal rear-axle acceleration [m/s^2].
+    :param steering_angle_rad: front tyre steering angle [rad].
+    :param yaw_rate_rps: yaw rate [rad/s].
+    """
+
+    pose: np.ndarray
+    speed_mps: float
+    acceleration_mps2: float = 0.0
+    steering_angle_rad: float = 0.0
+    yaw_rate_rps: float = 0.0
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """States the ego would drive, ``C`` candidates x ``H + 1`` steps (index 0 is the current state).
+
+    :param time_s: ``(H + 1,)`` time since now [s].
+    :param pose: ``(C, H + 1, 3)`` rear-axle pose, global frame.
+    :param speed_mps: ``(C, H + 1)`` longitudinal rear-axle velocity.
+    :param acceleration_mps2: ``(C, H + 1)`` longitudinal rear-axle acceleration (after the actuator lag).
+    :param steering_angle_rad: ``(C, H + 1)``.
+    :param yaw_rate_rps: ``(C, H + 1)`` angular velocity.
+    :param yaw_acceleration_rps2: ``(C, H + 1)`` angular acceleration.
+    """
+
+    time_s: np.ndarray
+    pose: np.ndarray
+    speed_mps: np.ndarray
+    acceleration_mps2: np.ndarray
+    steering_angle_rad: np.ndarray
+    yaw_rate_rps: np.ndarray
+    yaw_acceleration_rps2: np.ndarray
+
+    @property
+    def num_candidates(self) -> int:
+        return self.pose.shape[0]
+
+
+def _principal_value(angle: np.ndarray) -> np.ndarray:
+    """Angles to [-pi, pi), as nuPlan's ``principal_value`` / ``angle_diff``."""
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+@lru_cache(maxsize=8)
+def _fit_matrices(num_displacements: int, dt: float, jerk_penalty: float) -> Tuple[np.ndarray, np.ndarray]:
+    """``L`` (rows a_k of nuPlan's design matrices) and the velocity fit's solution operator ``K`` with x = K s."""
+    m = num_displacements
+    lower = np.tri(m, dtype=np.float64) * dt**2  # row k: dt^2 in columns 1..k
+    lower[:, 0] = dt
+    jerk = np.zeros((max(m - 2, 0), m))
+    if m > 2:
+        idx = np.arange(m - 2)
+        jerk[idx, idx + 1] = -1.0
+        jerk[idx, idx + 2] = 1.0
+    normal = lower.T @ lower + jerk_penalty * jerk.T @ jerk
+    operator = np.linalg.pinv(normal) @ lower.T
+    lower.setflags(write=False)
+    operator.setflags(write=False)
+    return lower, operator
+
+
+@lru_cache(maxsize=8)
+def _max_index(m: int) -> np.ndarray:
+    index = np.arange(m)
+    out = np.maximum(index[:, None], index[None, :])
+    out.setflags(write=False)
+    return out
+
+
+def fit_velocity_curvature_profiles(
+    reference_pose: np.ndarray, config: LQRConfig = LQRConfig()
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """nuPlan's ``get_velocity_curvature_profiles_with_derivatives_from_poses`` for ``C`` trajectories at once.
+
+    :param reference_pose: ``(C, N, 3)`` poses sampled at ``config.discretization_time_s``, ``N >= 4``.
+    :return: velocity ``(C, N-1)``, acceleration ``(C, N-2)``, curvature ``(C, N-1)``, curvature rate ``(C, N-2)``.
+    """
+    pose = np.asarray(reference_pose, dtype=np.float64)
+    if pose.ndim != 3 or pose.shape[2] != 3 or pose.shape[1] < 4:
+        raise ValueError(f"reference poses must be (C, N>=4, 3), got {pose.shape}")
+    dt = config.discretization_time_s
+    diff = np.diff(pose, axis=1)
+    heading = pose[:, :-1, 2]
+    m = diff.shape[1]
+    _, operator = _fit_matrices(m, dt, config.jerk_penalty)
+    along = np.cos(heading) * diff[..., 0] + np.sin(heading) * diff[..., 1]  # (C, M)
+    solution = along @ operator.T
+    acceleration = solution[:, 1:]
+    velocity = solution[:, :1] + np.concatenate(
+        [np.zeros((len(pose), 1)), np.cumsum(acceleration * dt, axis=1)], axis=1
+    )
+    heading_change = _principal_value(diff[..., 2])
+    # The curvature fit's normal matrix L^T diag(v^2) L from suffix sums of v^2 (L's rows are constant prefixes).
+    squared = velocity**2
+    suffix = np.cumsum(squared[:, ::-1], axis=1)[:, ::-1]  # (C, M): sum_{k >= i} v_k^2
+    normal = (dt**4) * suffix[:, _max_index(m)]
+    normal[:, 0, 1:] = normal[:, 1:, 0] = (dt**3) * suffix[:, 1:]
+    normal[:, 0, 0] = (dt**2) * suffix[:, 0]
+    normal += config.curvature_rate_penalty * np.eye(m)
+    normal[:, 0, 0] += 1e-10 - config.curvature_rate_penalty  # nuPlan's INITIAL_CURVATURE_PENALTY on curvature_0
+    weighted_y = velocity * heading_change
+    suffix_y = np.cumsum(weighted_y[:, ::-1], axis=1)[:, ::-1]
+    rhs = np.concatenate([dt * suffix_y[:, :1], (dt**2) * suffix_y[:, 1:]], axis=1)
+    curvature_solution = np.linalg.solve(normal, rhs[..., None])[..., 0]
+    curvature_rate = curvature_solution[:, 1:]
+    curvature = curvature_solution[:, :1] + np.concatenate(
+        [np.zeros((len(pose), 1)), np.cumsum(curvature_rate * dt, axis=1)], axis=1
+    )
+    return velocity, acceleration, curvature, curvature_rate
+
+
+def _lateral_command(
+    lateral_state: np.ndarray,
+    velocity0: np.ndarray,
+    acceleration_cmd: np.ndarray,
+    curvature_window: np.ndarray,
+    config: LQRConfig,
+    wheel_base_m: float,
+) -> np.ndarray:
+    """Steering-rate command of nuPlan's lateral LQR, ``(C,)``; the N-step affine model in closed form.
+
+    The per-step model is e' = e + a_k psi, psi' = psi + b_k delta + h_k, delta' = delta + dt u with
+    a_k = v_k dt, b_k = v_k dt / L, h_k = -v_k kappa_k dt.
+    """
+    dt = config.discretization_time_s
+    n = config.tracking_horizon
+    steps = np.arange(n, dtype=np.float64)
+    velocity = velocity0[:, None] + acceleration_cmd[:, None] * dt * steps[None]  # (C, N)
+    a = velocity * dt
+    b = velocity * dt / wheel_base_m
+    h = -velocity * curvature_window * dt
+    b_before = np.cumsum(b, axis=1) - b  # sum_{j<k} b_j
+    h_before = np.cumsum(h, axis=1) - h
+    bj_before = np.cumsum(b * steps * dt, axis=1) - b * steps * dt  # sum_{j<k} b_j j dt
+    e0, psi0, delta0 = lateral_state[:, 0], lateral_state[:, 1], lateral_state[:, 2]
+    psi_free = psi0[:, None] + delta0[:, None] * b_before + h_before  # (C, N) heading error at k, u = 0
+    free = np.stack(
+        [
+            e0 + np.sum(a * psi_free, axis=1),
+            psi0 + delta0 * b.sum(axis=1) + h.sum(axis=1),
+            delta0,
+        ],
+        axis=1,
+    )
+    gain = np.stack([np.sum(a * bj_before, axis=1), np.sum(b * steps * dt, axis=1), np.full_like(e0, n * dt)], axis=1)
+    free[:, 1:] = _principal_value(free[:, 1:])
+    q = np.asarray(config.q_lateral, dtype=np.float64)
+    return -np.sum(q * gain * free, axis=1) / (np.sum(q * gain * gain, axis=1) + config.r_lateral)
+
+
+def simulate_tracking(
+    reference_pose: np.ndarray,
+    initial_state: EgoDynamicState,
+    steps: int,
+    lqr: LQRConfig = LQRConfig(),
+    bicycle: BicycleConfig = BicycleConfig(),
+    vehicle: VehicleParameters = PACIFICA,
+) -> Rollout:
+    """Track ``C`` reference trajectories from the same initial state for ``steps`` controller steps.
+
+    :param reference_pose: ``(C, N, 3)`` rear-axle poses at ``t = 0, dt, ..., (N-1) dt`` (global frame), ``N >= 4``;
+        index 0 is the reference at the current time.
+    :param initial_state: the ego now.
+    :param steps: number of steps ``H`` to simulate (the scorer uses 40 = 4 s).
+    """
+    reference = np.asarray(reference_pose, dtype=np.float64)
+    velocity_profile, _, curvature_profile, _ = fit_velocity_curvature_profiles(reference, lqr)
+    c = reference.shape[0]
+    last = velocity_profile.shape[1] - 1
+    dt = lqr.discretization_time_s
+    horizon = lqr.tracking_horizon
+    wheel_base = vehicle.wheel_base_m
+
+    x = np.full(c, float(initial_state.pose[0]))
+    y = np.full(c, float(initial_state.pose[1]))
+    heading = np.full(c, float(initial_state.pose[2]))
+    speed = np.full(c, float(initial_state.speed_mps))
+    accel = np.full(c, float(initial_state.acceleration_mps2))
+    steer = np.full(c, float(initial_state.steering_angle_rad))
+    yaw_rate = np.full(c, float(initial_state.yaw_rate_rps))
+
+    out = np.empty((7, c, steps + 1))
+    out[:, :, 0] = np.stack([x, y, heading, speed, accel, steer, yaw_rate])
+    yaw_accel = np.zeros((c, steps + 1))
+    rows = np.arange(c)
+    window = np.arange(horizon)
+    accel_gain = dt / (dt + bicycle.accel_time_constant_s)
+    steer_gain = dt / (dt + bicycle.steering_angle_time_constant_s)
+    for i in range(steps):
+        ref = reference[:, min(i, reference.shape[1] - 1)]
+        dx, dy = x - ref[:, 0], y - ref[:, 1]
+        lateral_error = -dx * np.sin(ref[:, 2]) + dy * np.cos(ref[:, 2])
+        heading_error = _principal_value(heading - ref[:, 2])
+        reference_speed = velocity_profile[:, min(i + horizon, last)]
+        curvature_window = curvature_profile[rows[:, None], np.minimum(i + window, last)[None, :]]
+
+        b_long = horizon * dt
+        accel_cmd = -(b_long * lqr.q_longitudinal * (speed - reference_speed)) / (
+            b_long * b_long * lqr.q_longitudinal + lqr.r_longitudinal
+        )
+        steer_rate_cmd = _lateral_command(
+            np.stack([lateral_error, heading_error, steer], axis=1), speed, accel_cmd, curvature_window, lqr, wheel_base
+        )
+        stopping = (reference_speed <= lqr.stopping_velocity_mps) & (speed <= lqr.stopping_velocity_mps)
+        accel_cmd = np.where(stopping, -lqr.stopping_proportional_gain * (speed - reference_speed), accel_cmd)
+        steer_rate_cmd = np.where(stopping, 0.0, steer_rate_cmd)
+
+        # Kinematic bicycle: first-order lags, then Euler integration from the old pose, speed and steering angle.
+        new_accel = accel + accel_gain * (accel_cmd - accel)
+        new_steer_target = steer + steer_gain * (dt * steer_rate_cmd)
+        steer_rate = (new_steer_target - steer) / dt
+        x = x + speed * np.cos(heading) * dt
+        y = y + speed * np.sin(heading) * dt
+        heading = _principal_value(heading + speed * np.tan(steer) / wheel_base * dt)
+        speed = speed + new_accel * dt
+        steer = np.clip(steer + steer_rate * dt, -bicycle.max_steering_angle_rad, bicycle.max_steering_angle_rad)
+        new_yaw_rate = speed * np.tan(steer) / wheel_base
+        yaw_accel[:, i + 1] = (new_yaw_rate - yaw_rate) / dt
+        yaw_rate = new_yaw_rate
+        accel = new_accel
+        out[:, :, i + 1] = np.stack([x, y, heading, speed, accel, steer, yaw_rate])
+
+    return Rollout(
+        time_s=np.arange(steps + 1) * dt,
+        pose=np.stack([out[0], out[1], out[2]], axis=-1),
+        speed_mps=out[3],
+        acceleration_mps2=out[4],
+        steering_angle_rad=out[5],
+        yaw_rate_rps=out[6],
+        yaw_acceleration_rps2=yaw_accel,
+    )

@@ -1,0 +1,460 @@
+"""The devkit-free planner step: Scene -> gated GameFormer -> scored candidates -> a safe ego trajectory.
+
+``TEPlanner.plan(scene)`` runs, in order:
+
+1. **Sanitise**: agents with a non-finite current state are dropped (logged); non-finite past samples become
+   unobserved. A non-finite ego state is the caller's mistake and raises ``ValueError``.
+2. **Features + model**: GameFormer-Planner's features and the gated GameFormer (thresholds from the config).
+   A model exception or non-finite output is logged; planning goes on with the candidates that do not need it.
+3. **Candidates** (``candidate_sources``): ``ego_modes`` (the ego's modes of the last game level, the paper's
+   choice), ``planner_plan`` (the planner head's plan), ``centerline`` (PDM-Closed-style IDM proposals along the
+   route, a safety net). Each is 8 s at 0.1 s, rear axle, global frame, starting at the ego's current pose.
+4. **Forecasts** for the other agents from the model's last level (``forecast_mode``).
+5. **Scoring**: every candidate is tracked by nuPlan's LQR + kinematic bicycle for the scoring horizon and scored
+   with nuPlan's metrics (:mod:`nuplan_te_planner.scoring`). The best total wins; ties go to the higher prior
+   (planner plan 1, ego modes their probability, centre-line proposals 0).
+6. **Safety**: PDM-Closed's emergency stop (the winner has an at-fault collision within ``emergency_time_s`` while
+   the ego is at most ``emergency_max_speed_mps``) and a stopping fallback when no candidate scores above
+   ``min_total_score`` (both logged). A trajectory that is not finite is never returned.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Tuple, Union
+
+import numpy as np
+import torch
+
+from nuplan_te_planner.control import (
+    PACIFICA,
+    BicycleConfig,
+    EgoDynamicState,
+    LQRConfig,
+    VehicleParameters,
+    simulate_tracking,
+)
+from nuplan_te_planner.features import FeatureBuilder, FeatureConfig
+from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
+from nuplan_te_planner.scene import AgentsHistory, Scene
+from nuplan_te_planner.scoring import (
+    FORECAST_MODES,
+    CandidateScorer,
+    CandidateScores,
+    MapConfig,
+    ProposalConfig,
+    ScorerConfig,
+    ScoringMap,
+    centerline_proposals,
+    constant_velocity_forecasts,
+    model_forecasts,
+)
+from nuplan_te_planner.scoring.forecasts import headings_from_positions
+
+logger = logging.getLogger(__name__)
+
+CANDIDATE_SOURCES = ("ego_modes", "planner_plan", "centerline")
+DECISIONS = ("scored", "emergency_stop", "fallback_stop")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Everything the planner step can be told. Defaults: the paper's Test14-random thresholds, nuPlan's metrics.
+
+    :param thresholds: TE gate thresholds ``(T^0, ..., T^{K-1})``; None switches the gate off.
+    :param freeze_ego: whether the gate may freeze the ego (see :mod:`nuplan_te_planner.model.gate`).
+    :param entropy_normalization: TE normaliser used by the gate.
+    :param candidate_sources: subset of :data:`CANDIDATE_SOURCES`.
+    :param forecast_mode: one of :data:`nuplan_te_planner.scoring.FORECAST_MODES`.
+    :param trajectory_horizon_s: length of the returned trajectory (nuPlan's rules ask for >= 8 s).
+    :param dt_s: step of the returned trajectory and of the controller.
+    :param emergency_time_s: emergency stop when the winner collides at fault within this time ...
+    :param emergency_max_speed_mps: ... and the ego is not faster than this.
+    :param braking_deceleration_mps2: deceleration of the emergency and fallback stops (nuPlan's comfort bound).
+    :param min_total_score: a winner at or below this total triggers the stopping fallback.
+    :param device: torch device of the model.
+    """
+
+    thresholds: Optional[Tuple[float, ...]] = (30.0, 28.0)
+    freeze_ego: bool = False
+    entropy_normalization: str = "step"
+    candidate_sources: Tuple[str, ...] = CANDIDATE_SOURCES
+    forecast_mode: str = "most_likely"
+    trajectory_horizon_s: float = 8.0
+    dt_s: float = 0.1
+    emergency_time_s: float = 2.0
+    emergency_max_speed_mps: float = 5.0
+    braking_deceleration_mps2: float = 4.05
+    min_total_score: float = 1e-6
+    device: str = "cpu"
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    scorer: ScorerConfig = field(default_factory=ScorerConfig)
+    proposals: ProposalConfig = field(default_factory=ProposalConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    lqr: LQRConfig = field(default_factory=LQRConfig)
+    bicycle: BicycleConfig = field(default_factory=BicycleConfig)
+    vehicle: VehicleParameters = PACIFICA
+
+    def __post_init__(self) -> None:
+        sources = tuple(self.candidate_sources)
+        unknown = set(sources) - set(CANDIDATE_SOURCES)
+        if unknown or not sources:
+            raise ValueError(f"candidate_sources must be a non-empty subset of {CANDIDATE_SOURCES}, got {sources}")
+        object.__setattr__(self, "candidate_sources", sources)
+        if self.thresholds is not None:
+            object.__setattr__(self, "thresholds", tuple(float(t) for t in self.thresholds))
+        if self.forecast_mode not in FORECAST_MODES:
+            raise ValueError(f"forecast_mode must be one of {FORECAST_MODES}, got {self.forecast_mode!r}")
+        if self.trajectory_horizon_s < 8.0:
+            raise ValueError("nuPlan requires trajectories of at least 8 s")
+        if abs(self.dt_s - self.lqr.discretization_time_s) > 1e-9:
+            raise ValueError("dt_s must equal the LQR tracker's discretization time")
+        if self.scorer.horizon_s > self.trajectory_horizon_s:
+            raise ValueError("the scoring horizon cannot exceed the trajectory horizon")
+
+    @property
+    def gate(self) -> GateConfig:
+        return GateConfig(self.thresholds, freeze_ego=self.freeze_ego, normalization=self.entropy_normalization)
+
+
+@dataclass(frozen=True)
+class PlannedTrajectory:
+    """The ego trajectory to follow: rear axle, global frame, ``time_s[0]`` = the current time.
+
+    :param time_s: ``(N,)`` absolute time [s]. :param pose: ``(N, 3)`` x [m], y [m], heading [rad].
+    :param speed_mps: ``(N,)`` longitudinal speed. :param acceleration_mps2: ``(N,)`` longitudinal acceleration.
+    :param yaw_rate_rps: ``(N,)``.
+    """
+
+    time_s: np.ndarray
+    pose: np.ndarray
+    speed_mps: np.ndarray
+    acceleration_mps2: np.ndarray
+    yaw_rate_rps: np.ndarray
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.time_s[-1] - self.time_s[0])
+
+    @classmethod
+    def from_poses(cls, time_s: np.ndarray, pose: np.ndarray, speed0: float) -> PlannedTrajectory:
+        dt = np.diff(time_s)
+        step = np.diff(pose[:, :2], axis=0)
+        along = np.cos(pose[:-1, 2]) * step[:, 0] + np.sin(pose[:-1, 2]) * step[:, 1]
+        speed = np.concatenate([[speed0], along / dt])
+        accel = np.concatenate([np.diff(speed) / dt, [0.0]])
+        yaw_rate = np.concatenate([np.diff(np.unwrap(pose[:, 2])) / dt, [0.0]])
+        return cls(time_s, pose, speed, accel, yaw_rate)
+
+    def is_finite(self) -> bool:
+        return all(np.isfinite(a).all() for a in (self.time_s, self.pose, self.speed_mps, self.acceleration_mps2))
+
+
+@dataclass
+class PlanReport:
+    """What happened in one planner step.
+
+    :param decision: one of :data:`DECISIONS`. :param chosen: index of the winning candidate (-1 for a stop).
+    :param candidate_sources: source of each candidate. :param candidate_prior: tie-break prior of each candidate.
+    :param scores: per-candidate metric scores, None when nothing was scored.
+    :param agent_tokens: tokens of the agents the model decoded (ego first, as ``"ego"``).
+    :param agent_entropy: ``(levels, len(agent_tokens))`` TE of each decoded agent per game level.
+    :param frozen_after_level: per decoded agent, the level whose output it kept (-1: never frozen).
+    :param agent_decodes: agent-decodes the gated decoder ran.
+    :param timings_ms: ``features``, ``model``, ``scoring`` and ``total`` wall time.
+    :param reasons: what was logged (fallbacks, dropped agents, map gaps).
+    """
+
+    decision: str = "fallback_stop"
+    chosen: int = -1
+    candidate_sources: List[str] = field(default_factory=list)
+    candidate_prior: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    scores: Optional[CandidateScores] = None
+    agent_tokens: Tuple[str, ...] = ()
+    agent_entropy: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    frozen_after_level: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    agent_decodes: int = 0
+    timings_ms: Dict[str, float] = field(default_factory=dict)
+    reasons: List[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    trajectory: PlannedTrajectory
+    report: PlanReport
+
+
+def sanitize_scene(scene: Scene) -> Tuple[Scene, List[str]]:
+    """Drop agents whose current state is not finite; mark non-finite past samples unobserved.
+
+    :raises ValueError: if the ego's current pose or velocity is not finite (a caller's mistake).
+    """
+    ego = scene.ego
+    if not (np.isfinite(ego.current_pose).all() and np.isfinite(ego.velocity_body[-1]).all()):
+        raise ValueError("the ego's current pose or velocity is not finite; the planner cannot start from it")
+    agents = scene.agents
+    messages: List[str] = []
+    if len(agents) == 0:
+        return scene, messages
+    sample_ok = (
+        np.isfinite(agents.pose).all(-1) & np.isfinite(agents.velocity).all(-1) & np.isfinite(agents.size).all(-1)
+    )
+    observed = agents.observed & sample_ok
+    keep = observed[-1] | ~agents.observed[-1]  # drop only agents present now with a broken state
+    dropped = [agents.track_tokens[i] for i in np.flatnonzero(~keep)]
+    if dropped:
+        messages.append(f"dropped agents with a non-finite current state: {dropped}")
+    if not (observed == agents.observed).all() or dropped:
+        clean = AgentsHistory(
+            tuple(agents.track_tokens[i] for i in np.flatnonzero(keep)),
+            agents.agent_type[keep],
+            observed[:, keep],
+            np.where(observed[..., None], agents.pose, 0.0)[:, keep],
+            np.where(observed[..., None], agents.velocity, 0.0)[:, keep],
+            np.where(observed[..., None], agents.size, 0.0)[:, keep],
+        )
+        scene = Scene(scene.ego, clean, scene.map, scene.route_roadblock_ids, scene.iteration)
+    return scene, messages
+
+
+def _ego_state(scene: Scene, vehicle: VehicleParameters, bicycle: BicycleConfig) -> EgoDynamicState:
+    ego = scene.ego
+    speed = float(ego.velocity_body[-1, 0])
+    yaw_rate = 0.0
+    if len(ego.time_s) >= 2:
+        step = float(ego.time_s[-1] - ego.time_s[-2])
+        yaw_rate = float(
+            np.arctan2(np.sin(ego.pose[-1, 2] - ego.pose[-2, 2]), np.cos(ego.pose[-1, 2] - ego.pose[-2, 2])) / step
+        )
+    if ego.steering_angle is not None and np.isfinite(ego.steering_angle[-1]):
+        steering = float(ego.steering_angle[-1])
+    elif abs(speed) > 0.5:
+        steering = float(np.arctan(vehicle.wheel_base_m * yaw_rate / speed))
+    else:
+        steering = 0.0
+    accel = float(ego.acceleration_body[-1, 0]) if np.isfinite(ego.acceleration_body[-1, 0]) else 0.0
+    limit = bicycle.max_steering_angle_rad
+    return EgoDynamicState(ego.current_pose.copy(), speed, accel, float(np.clip(steering, -limit, limit)), yaw_rate)
+
+
+def _to_global(local_xy: np.ndarray, anchor: np.ndarray) -> np.ndarray:
+    c, s = math.cos(anchor[2]), math.sin(anchor[2])
+    x, y = local_xy[..., 0], local_xy[..., 1]
+    return np.stack([anchor[0] + c * x - s * y, anchor[1] + s * x + c * y], -1)
+
+
+class TEPlanner:
+    """GameFormer with the TE gate, a PDM-style scorer and safety fallbacks; see the module docstring."""
+
+    def __init__(
+        self,
+        model: Optional[GameFormer] = None,
+        checkpoint_path: Optional[str] = None,
+        config: PlannerConfig = PlannerConfig(),
+    ) -> None:
+        if model is None and checkpoint_path is None:
+            raise ValueError("TEPlanner needs a GameFormer model or a checkpoint path")
+        if model is None:
+            model = load_gameformer(checkpoint_path, gate=config.gate)
+        self.config = config
+        self.model = model.to(config.device).eval()
+        self.model.set_gate(config.gate)
+        self.features = FeatureBuilder(config.features)
+        self.scorer = CandidateScorer(config.scorer, config.vehicle)
+
+    def set_thresholds(self, thresholds: Optional[Tuple[float, ...]]) -> None:
+        """Change the TE gate thresholds between steps (e.g. per scenario)."""
+        self.model.set_thresholds(thresholds)
+
+    # ------------------------------------------------------------------------------------------------ step
+    def plan(self, scene: Scene) -> PlanResult:
+        cfg = self.config
+        start = time.perf_counter()
+        report = PlanReport()
+        scene, messages = sanitize_scene(scene)
+        for message in messages:
+            self._note(report, message)
+        ego_state = _ego_state(scene, cfg.vehicle, cfg.bicycle)
+        steps = int(round(cfg.trajectory_horizon_s / cfg.dt_s))
+        times = scene.time_s + np.arange(steps + 1) * cfg.dt_s
+
+        t0 = time.perf_counter()
+        outputs, features = self._run_model(scene, report)
+        t1 = time.perf_counter()
+        report.timings_ms["model"] = (t1 - t0) * 1000.0 - report.timings_ms.get("features", 0.0)
+
+        candidates, sources, prior = [], [], []
+        scoring_steps = int(round(cfg.scorer.horizon_s / cfg.dt_s))
+        forecast_steps = max(scoring_steps, 1)
+        if outputs is not None and cfg.forecast_mode != "constant_velocity":
+            level = outputs["level"]
+            forecasts = model_forecasts(
+                scene,
+                features.neighbor_index,
+                level["positions"][1:],
+                level["scores"][1:],
+                cfg.forecast_mode,
+                forecast_steps,
+                cfg.dt_s,
+            )
+        else:
+            forecasts = constant_velocity_forecasts(scene, forecast_steps, cfg.dt_s)
+        scoring_map = ScoringMap(scene, cfg.map)
+        for message in scoring_map.warnings:
+            self._note(report, message)
+
+        anchor = scene.ego.current_pose
+        if outputs is not None and "ego_modes" in cfg.candidate_sources:
+            xy = _to_global(outputs["level"]["positions"][0, :, :steps], anchor)
+            xy = np.concatenate([np.repeat(anchor[None, None, :2], len(xy), axis=0), xy], axis=1)
+            heading = headings_from_positions(xy, np.full(len(xy), anchor[2]))
+            candidates.append(np.concatenate([xy, heading[..., None]], -1))
+            logits = outputs["level"]["scores"][0]
+            probability = np.exp(logits - logits.max())
+            probability /= probability.sum()
+            sources += ["ego_modes"] * len(xy)
+            prior.append(probability)
+        if outputs is not None and "planner_plan" in cfg.candidate_sources:
+            plan = outputs["plan"][:steps]
+            xy = np.concatenate([anchor[None, :2], _to_global(plan[:, :2], anchor)], 0)
+            heading = np.concatenate([[anchor[2]], plan[:, 2] + anchor[2]])
+            candidates.append(np.concatenate([xy, heading[:, None]], -1)[None])
+            sources.append("planner_plan")
+            prior.append(np.ones(1))
+        if "centerline" in cfg.candidate_sources:
+            proposals = centerline_proposals(scene, scoring_map, forecasts, steps, cfg.dt_s, cfg.proposals, cfg.vehicle)
+            if proposals is not None:
+                candidates.append(proposals)
+                sources += ["centerline"] * len(proposals)
+                prior.append(np.zeros(len(proposals)))
+        trajectory = self._choose(scene, ego_state, times, candidates, sources, prior, forecasts, scoring_map, report)
+        t2 = time.perf_counter()
+        report.timings_ms["scoring"] = (t2 - t1) * 1000.0
+        report.timings_ms["total"] = (t2 - start) * 1000.0
+        return PlanResult(trajectory, report)
+
+    def _note(self, report: PlanReport, message: str) -> None:
+        logger.warning(message)
+        report.reasons.append(message)
+
+    def _run_model(self, scene: Scene, report: PlanReport):
+        """Features and the gated forward pass; (None, features) after a logged failure."""
+        t0 = time.perf_counter()
+        features = self.features.build(scene)
+        report.timings_ms["features"] = (time.perf_counter() - t0) * 1000.0
+        try:
+            with torch.no_grad():
+                decoder, plan = self.model(features.tensors(self.config.device))
+        except Exception as error:  # any model failure falls back; the cause is logged and reported
+            self._note(report, f"model failed ({type(error).__name__}: {error}); planning without it")
+            return None, features
+        levels = sorted(int(k.split("_")[1]) for k in decoder if k.startswith("level_") and k.endswith("_interactions"))
+        last = levels[-1]
+        positions = decoder[f"level_{last}_interactions"][0, ..., :2].cpu().double().numpy()
+        scores = decoder[f"level_{last}_scores"][0].cpu().double().numpy()
+        plan_np = plan[0].cpu().double().numpy()
+        valid = decoder["agent_valid"][0].cpu().numpy()
+        if not (
+            np.isfinite(positions[valid]).all() and np.isfinite(scores[valid]).all() and np.isfinite(plan_np).all()
+        ):
+            self._note(report, "model returned non-finite outputs; planning without it")
+            return None, features
+        tokens = ("ego",) + tuple(features.neighbor_tokens[: int(valid.sum()) - 1])
+        index = np.flatnonzero(valid)
+        report.agent_tokens = tokens
+        report.agent_entropy = np.stack(
+            [decoder[f"level_{k}_entropy"][0].cpu().double().numpy()[index] for k in levels]
+        )
+        active = np.stack([decoder[f"level_{k}_active"][0].cpu().numpy()[index] for k in levels])  # (L, A)
+        decoded_everywhere = active.all(axis=0)
+        report.frozen_after_level = np.where(decoded_everywhere, -1, np.argmin(active, axis=0) - 1)
+        report.agent_decodes = int(decoder["agent_decodes"].sum()) if "agent_decodes" in decoder else 0
+        valid_rows = valid.copy()
+        positions = np.where(valid_rows[:, None, None, None], positions, 0.0)
+        return {
+            "level": {"positions": positions, "scores": np.where(valid_rows[:, None], scores, 0.0)},
+            "plan": plan_np,
+        }, features
+
+    def _choose(self, scene, ego_state, times, candidates, sources, prior, forecasts, scoring_map, report):
+        cfg = self.config
+        steps = len(times) - 1
+        report.candidate_sources = list(sources)
+        if not candidates:
+            self._note(report, "no candidate trajectories (no model output and no route for proposals); stopping")
+            return self._stop(scene, ego_state, times, scoring_map, report, "fallback_stop")
+        poses = np.concatenate(candidates, axis=0)
+        report.candidate_prior = np.concatenate(prior)
+        finite = np.isfinite(poses).all(axis=(1, 2))
+        if not finite.all():
+            self._note(report, f"{int((~finite).sum())} candidates were not finite and were discarded")
+            poses = np.where(finite[:, None, None], poses, poses[np.argmax(finite)] if finite.any() else 0.0)
+        if not finite.any():
+            return self._stop(scene, ego_state, times, scoring_map, report, "fallback_stop")
+        scoring_steps = int(round(cfg.scorer.horizon_s / cfg.dt_s))
+        rollout = simulate_tracking(poses, ego_state, scoring_steps, cfg.lqr, cfg.bicycle, cfg.vehicle)
+        scores = self.scorer.score(rollout, forecasts, scoring_map)
+        total = np.where(finite, np.nan_to_num(scores.total, nan=0.0), -1.0)
+        report.scores = scores
+        best = int(np.lexsort((-report.candidate_prior, -total))[0])
+        report.chosen = best
+        if total[best] <= cfg.min_total_score:
+            self._note(report, "every candidate scores 0; stopping")
+            return self._stop(scene, ego_state, times, scoring_map, report, "fallback_stop")
+        if (
+            scores.time_to_at_fault_collision_s[best] <= cfg.emergency_time_s
+            and abs(ego_state.speed_mps) <= cfg.emergency_max_speed_mps
+        ):
+            self._note(
+                report,
+                f"emergency stop: the best candidate collides at fault in "
+                f"{scores.time_to_at_fault_collision_s[best]:.1f} s",
+            )
+            return self._stop(scene, ego_state, times, scoring_map, report, "emergency_stop")
+        trajectory = PlannedTrajectory.from_poses(times, poses[best, : steps + 1], ego_state.speed_mps)
+        if not trajectory.is_finite():
+            self._note(report, "the chosen trajectory is not finite; stopping")
+            return self._stop(scene, ego_state, times, scoring_map, report, "fallback_stop")
+        report.decision = "scored"
+        return trajectory
+
+    def _stop(self, scene, ego_state, times, scoring_map, report, decision: str) -> PlannedTrajectory:
+        """Brake at ``braking_deceleration_mps2`` to a standstill, along the route path where the ego follows it,
+        straight ahead otherwise."""
+        report.decision = decision
+        report.chosen = -1
+        t = times - times[0]
+        speed0 = max(ego_state.speed_mps, 0.0)
+        decel = self.config.braking_deceleration_mps2
+        stop_time = speed0 / decel
+        tt = np.minimum(t, stop_time)
+        distance = speed0 * tt - 0.5 * decel * tt**2
+        speed = np.maximum(speed0 - decel * t, 0.0)
+        anchor = ego_state.pose
+        path = scoring_map.route_path
+        pose = None
+        if path is not None and speed0 > 0.0:
+            s0, d0 = path.project(anchor[None, :2])
+            _, path_heading = path.sample(s0)
+            if abs(np.angle(np.exp(1j * (path_heading[0] - anchor[2])))) < np.deg2rad(30.0):
+                xy, heading = path.sample(s0[0] + distance)
+                xy = xy + d0[0] * np.stack([-np.sin(heading), np.cos(heading)], -1)
+                xy[0] = anchor[:2]
+                pose = np.concatenate([xy, headings_from_positions(xy, anchor[2], min_step_m=0.02)[:, None]], -1)
+        if pose is None:
+            direction = np.array([math.cos(anchor[2]), math.sin(anchor[2])])
+            xy = anchor[None, :2] + distance[:, None] * direction[None]
+            pose = np.concatenate([xy, np.full((len(t), 1), anchor[2])], -1)
+        accel = np.where(t < stop_time, -decel, 0.0) if speed0 > 0 else np.zeros_like(t)
+        return PlannedTrajectory(
+            times, pose, speed, accel, np.concatenate([np.diff(np.unwrap(pose[:, 2])) / np.diff(t), [0.0]])
+        )
+
+
+def load_planner(checkpoint_path: Union[str, os.PathLike], config: PlannerConfig = PlannerConfig()) -> TEPlanner:
+    """A :class:`TEPlanner` from a GameFormer-Planner checkpoint (architecture read from the state dict)."""
+    return TEPlanner(checkpoint_path=str(checkpoint_path), config=config)

@@ -1,0 +1,125 @@
+"""Centre-line proposals in the manner of PDM-Closed: lateral offsets x target speeds along the route, IDM-driven.
+
+Each proposal follows the route path (:class:`~nuplan_te_planner.scoring.scene_map.ReferencePath`) shifted
+sideways by an offset (the ego's current offset blends into it over ``offset_settle_s``), with its speed given by the
+Intelligent Driver Model towards ``fraction x speed limit``. The IDM's leaders are the agents inside the proposal's
+corridor ahead (moving along the path at their current along-path speed) and red lights on the path (standing still
+at the connector's entry). All proposals are integrated together (vectorised over proposals and leaders).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import numpy as np
+
+from nuplan_te_planner.control import PACIFICA, VehicleParameters
+from nuplan_te_planner.scene import Scene
+from nuplan_te_planner.scoring.forecasts import AgentForecasts, headings_from_positions
+from nuplan_te_planner.scoring.scene_map import ScoringMap
+
+
+@dataclass(frozen=True)
+class ProposalConfig:
+    """PDM-Closed's proposal grid and IDM parameters."""
+
+    lateral_offsets_m: Tuple[float, ...] = (-1.0, 0.0, 1.0)
+    speed_fractions: Tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
+    default_speed_limit_mps: float = 15.0
+    max_acceleration_mps2: float = 1.5
+    comfortable_deceleration_mps2: float = 3.0
+    max_deceleration_mps2: float = 4.05
+    time_headway_s: float = 1.5
+    min_gap_m: float = 1.0
+    acceleration_exponent: float = 4.0
+    offset_settle_s: float = 3.0
+    corridor_margin_m: float = 0.5
+
+
+def centerline_proposals(
+    scene: Scene,
+    scoring_map: ScoringMap,
+    forecasts: AgentForecasts,
+    steps: int,
+    dt: float,
+    config: ProposalConfig = ProposalConfig(),
+    vehicle: VehicleParameters = PACIFICA,
+) -> Optional[np.ndarray]:
+    """``(P, steps + 1, 3)`` rear-axle poses (global), index 0 = the ego now; None when there is no route path."""
+    path = scoring_map.route_path
+    if path is None:
+        return None
+    ego = scene.ego.current_pose
+    speed0 = max(float(scene.ego.velocity_body[-1, 0]), 0.0)
+    s0_arr, d0_arr = path.project(ego[None, :2])
+    s0, d0 = float(s0_arr[0]), float(d0_arr[0])
+    limit = (
+        float(np.interp(s0, path.arc_m, path.speed_limit_mps)) if np.isfinite(path.speed_limit_mps).all() else np.nan
+    )
+    if not np.isfinite(limit) or limit <= 0:
+        limit = config.default_speed_limit_mps
+    offsets = np.repeat(np.asarray(config.lateral_offsets_m, dtype=np.float64), len(config.speed_fractions))
+    targets = np.tile(np.asarray(config.speed_fractions, dtype=np.float64), len(config.lateral_offsets_m)) * limit
+    p = len(offsets)
+
+    # Leaders: agents ahead inside each proposal's corridor, and red lights on the path.
+    front = s0 + vehicle.front_length_m
+    lead_s = np.zeros((p, 0))
+    lead_v = np.zeros((p, 0))
+    if len(forecasts):
+        best_mode = np.argmax(forecasts.probability, axis=1)
+        pose_now = forecasts.pose[np.arange(len(forecasts)), best_mode, 0]
+        speed_now = forecasts.speed_mps[np.arange(len(forecasts)), best_mode, 0]
+        s_a, d_a = path.project(pose_now[:, :2])
+        _, path_heading = path.sample(s_a)
+        along = speed_now * np.cos(pose_now[:, 2] - path_heading)
+        half_length = forecasts.size_m[:, 0] / 2.0
+        half_width = forecasts.size_m[:, 1] / 2.0
+        ahead = (s_a - half_length > front) & (s_a < path.length_m)
+        corridor = np.abs(d_a[None, :] - offsets[:, None]) < (
+            vehicle.width_m / 2 + half_width[None, :] + config.corridor_margin_m
+        )
+        relevant = corridor & ahead[None, :]
+        lead_s = np.where(relevant, (s_a - half_length)[None, :], np.inf)
+        lead_v = np.where(relevant, np.maximum(along, 0.0)[None, :], 0.0)
+    stops = path.red_light_stops_m[path.red_light_stops_m > front] if len(path.red_light_stops_m) else np.zeros(0)
+    if len(stops):
+        lead_s = np.concatenate([lead_s, np.repeat(stops[None, :], p, axis=0)], axis=1)
+        lead_v = np.concatenate([lead_v, np.zeros((p, len(stops)))], axis=1)
+
+    s = np.full(p, s0)
+    v = np.full(p, speed0)
+    s_hist = np.empty((p, steps + 1))
+    s_hist[:, 0] = s
+    a_max, b = config.max_acceleration_mps2, config.comfortable_deceleration_mps2
+    for k in range(steps):
+        t = k * dt
+        free = 1.0 - (v / np.maximum(targets, 0.1)) ** config.acceleration_exponent
+        if lead_s.shape[1]:
+            position = lead_s + lead_v * t
+            gap = position - (s + vehicle.front_length_m)[:, None]
+            nearest = np.argmin(gap, axis=1)
+            rows = np.arange(p)
+            g = np.maximum(gap[rows, nearest], 0.1)
+            dv = v - lead_v[rows, nearest]
+            desired = config.min_gap_m + v * config.time_headway_s + v * dv / (2.0 * np.sqrt(a_max * b))
+            interaction = np.where(np.isfinite(gap[rows, nearest]), (np.maximum(desired, 0.0) / g) ** 2, 0.0)
+        else:
+            interaction = 0.0
+        accel = np.clip(a_max * (free - interaction), -config.max_deceleration_mps2, a_max)
+        v_next = np.maximum(v + accel * dt, 0.0)
+        s = s + 0.5 * (v + v_next) * dt
+        v = v_next
+        s_hist[:, k + 1] = s
+
+    time = np.arange(steps + 1) * dt
+    x = np.clip(time / max(config.offset_settle_s, dt), 0.0, 1.0)
+    blend = 1.0 - (3 * x**2 - 2 * x**3)
+    lateral = offsets[:, None] + (d0 - offsets[:, None]) * blend[None, :]
+    xy, heading = path.sample(s_hist)
+    normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
+    xy = xy + lateral[..., None] * normal
+    xy[:, 0] = ego[:2]
+    yaw = headings_from_positions(xy, np.full(p, ego[2]), min_step_m=0.02)
+    return np.concatenate([xy, yaw[..., None]], axis=-1)

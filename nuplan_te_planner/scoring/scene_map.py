@@ -1,0 +1,341 @@
+"""The map queries the scorer and the centre-line proposals need, built once per planning step from a Scene.
+
+Everything is in the global frame [m]. Lane polygons come from ``LaneSet.polygons``; a scene without them gets
+centre lines buffered by ``lane_half_width_m`` (logged). The drivable area is ``MapContext.drivable_area``, or the lane
+polygons where the scene has none. Connectivity is ``LaneSet.successor_ids`` or, where absent, inferred from the
+geometry.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import cached_property
+from typing import List, Optional, Tuple
+
+import numpy as np
+import shapely
+
+from nuplan_te_planner.scene import PolylineSet, Scene, TrafficLightStatus
+from nuplan_te_planner.scoring.geometry import box_corners
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Map-side settings of the scorer.
+
+    :param lane_half_width_m: half width of the lanes buffered from centre lines when a scene has no lane polygons.
+    :param successor_gap_m: inferred connectivity: largest gap from one element's end to the next one's start.
+    :param successor_heading_rad: inferred connectivity: largest heading change across the junction.
+    :param start_lane_heading_rad: the route path starts in a lane whose direction is within this of the ego's.
+    :param start_lane_search_m: how far from the ego a start lane may be when none contains the rear axle.
+    :param path_length_m: length of the route path ahead of the ego.
+    :param red_light_box_length_m: red lights on the route become a box this long at the connector's entry.
+    """
+
+    lane_half_width_m: float = 1.75
+    successor_gap_m: float = 0.5
+    successor_heading_rad: float = np.deg2rad(45.0)
+    start_lane_heading_rad: float = np.deg2rad(60.0)
+    start_lane_search_m: float = 5.0
+    path_length_m: float = 200.0
+    red_light_box_length_m: float = 1.0
+
+
+def _rings_to_polygons(rings: PolylineSet) -> np.ndarray:
+    polygons = []
+    for i in range(len(rings)):
+        ring = rings.element(i)
+        polygons.append(shapely.make_valid(shapely.Polygon(ring)) if len(ring) >= 3 else shapely.Polygon())
+    return np.array(polygons, dtype=object)
+
+
+def _wrap(angle: np.ndarray) -> np.ndarray:
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+@dataclass(frozen=True)
+class ReferencePath:
+    """A polyline along the route from the ego's lane on (global frame).
+
+    :param xy: ``(P, 2)`` points [m]. :param arc_m: ``(P,)`` arc length [m]. :param heading: ``(P,)`` [rad].
+    :param lane_index: ``(P,)`` the LaneSet element each point comes from.
+    :param speed_limit_mps: ``(P,)`` speed limit there (NaN where unknown).
+    :param red_light_stops_m: arc lengths where the path enters a lane connector whose light is red.
+    """
+
+    xy: np.ndarray
+    arc_m: np.ndarray
+    heading: np.ndarray
+    lane_index: np.ndarray
+    speed_limit_mps: np.ndarray
+    red_light_stops_m: np.ndarray
+
+    @property
+    def length_m(self) -> float:
+        return float(self.arc_m[-1])
+
+    @cached_property
+    def line(self) -> shapely.LineString:
+        return shapely.LineString(self.xy)
+
+    def project(self, points_xy: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Arc length and signed lateral offset (left positive) [m] of each point ``(N, 2)``."""
+        points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+        s = shapely.line_locate_point(self.line, shapely.points(points))
+        xy, heading = self.sample(s)
+        d = -(points[:, 0] - xy[:, 0]) * np.sin(heading) + (points[:, 1] - xy[:, 1]) * np.cos(heading)
+        return s, d
+
+    def sample(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Points ``(..., 2)`` and headings at arc lengths ``s`` (straight past the end)."""
+        s = np.asarray(s, dtype=np.float64)
+        clamped = np.clip(s, 0.0, self.arc_m[-1])
+        x = np.interp(clamped, self.arc_m, self.xy[:, 0])
+        y = np.interp(clamped, self.arc_m, self.xy[:, 1])
+        seg = np.clip(np.searchsorted(self.arc_m, clamped, side="right") - 1, 0, len(self.arc_m) - 2)
+        heading = self.heading[seg]
+        beyond = s - clamped
+        return np.stack([x + beyond * np.cos(heading), y + beyond * np.sin(heading)], -1), heading
+
+
+class ScoringMap:
+    """Lane polygons and trees, the drivable area, connectivity, speed limits, the route path and red lights."""
+
+    def __init__(self, scene: Scene, config: MapConfig = MapConfig()) -> None:
+        self.config = config
+        lanes = scene.map.lanes
+        self.lanes = lanes
+        self.num_lanes = len(lanes)
+        self.warnings: List[str] = []
+        if lanes.polygons is not None:
+            self.lane_polygons = _rings_to_polygons(lanes.polygons)
+        else:
+            lines = [
+                shapely.LineString(lanes.centerlines.element(i))
+                if lanes.centerlines.lengths[i] > 1
+                else shapely.Point(lanes.centerlines.element(i)[0])
+                for i in range(len(lanes))
+            ]
+            self.lane_polygons = shapely.buffer(
+                np.array(lines, dtype=object), config.lane_half_width_m, cap_style="flat"
+            )
+            if len(lanes):
+                self.warnings.append(
+                    f"scene has no lane polygons: using centre lines buffered by {config.lane_half_width_m} m"
+                )
+        self.lane_tree = shapely.STRtree(self.lane_polygons) if len(lanes) else None
+
+        drivable = _rings_to_polygons(scene.map.drivable_area)
+        if len(drivable) == 0 and len(lanes):
+            drivable = self.lane_polygons
+        self.drivable_tree = shapely.STRtree(drivable) if len(drivable) else None
+        if self.drivable_tree is None:
+            self.warnings.append("scene has no drivable area and no lanes: drivable-area compliance is not checked")
+
+        self._pad_centerlines(lanes.centerlines)
+        self.successors = self._successors()
+        self.speed_limit_mps = self._effective_speed_limits()
+        self.route_path = self._route_path(scene)
+        if self.route_path is None:
+            self.warnings.append("no route lane found near the ego: progress is measured along the ego's heading")
+        self.red_light_corners = self._red_light_boxes()
+
+    # ----------------------------------------------------------------------------------------------- lanes
+    def _pad_centerlines(self, centerlines: PolylineSet) -> None:
+        e = len(centerlines)
+        counts = centerlines.lengths if e else np.zeros(0, np.int64)
+        width = int(counts.max()) if e else 1
+        padded = np.zeros((e, max(width, 2), 2))
+        if e:
+            index = np.arange(width)[None, :]
+            take = np.minimum(index, counts[:, None] - 1) + centerlines.starts[:-1, None]
+            padded[:, :width] = centerlines.points_xy[take]
+            if width == 1:
+                padded[:, 1] = padded[:, 0]
+        self.centerline_points = padded
+        self.centerline_counts = np.maximum(counts, 1)
+        self.centerline_lines = (
+            shapely.linestrings(centerlines.points_xy, indices=centerlines.element_index)
+            if e and (counts >= 2).all()
+            else np.array([shapely.LineString(padded[i, : max(counts[i], 2)]) for i in range(e)], dtype=object)
+        )
+        first_seg = padded[:, 1] - padded[:, 0] if e else np.zeros((0, 2))
+        last = padded[np.arange(e), self.centerline_counts - 1] if e else np.zeros((0, 2))
+        before_last = padded[np.arange(e), np.maximum(self.centerline_counts - 2, 0)] if e else np.zeros((0, 2))
+        self._start_xy = padded[:, 0] if e else np.zeros((0, 2))
+        self._end_xy = last
+        self._start_heading = np.arctan2(first_seg[:, 1], first_seg[:, 0])
+        self._end_heading = np.arctan2(last[:, 1] - before_last[:, 1], last[:, 0] - before_last[:, 0])
+
+    def _successors(self) -> List[np.ndarray]:
+        e = self.num_lanes
+        if self.lanes.successor_ids is not None:
+            position = {lane_id: i for i, lane_id in enumerate(self.lanes.ids)}
+            return [
+                np.array([position[s] for s in succ if s in position], dtype=np.int64)
+                for succ in self.lanes.successor_ids
+            ]
+        if e == 0:
+            return []
+        gap = np.linalg.norm(self._end_xy[:, None, :] - self._start_xy[None, :, :], axis=-1)
+        turn = np.abs(_wrap(self._start_heading[None, :] - self._end_heading[:, None]))
+        linked = (gap <= self.config.successor_gap_m) & (turn <= self.config.successor_heading_rad)
+        np.fill_diagonal(linked, False)
+        return [np.flatnonzero(row) for row in linked]
+
+    def successor_pairs(self) -> np.ndarray:
+        """``(K, 2)`` (element, successor) index pairs."""
+        pairs = [(i, j) for i, succ in enumerate(self.successors) for j in succ]
+        return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+    def _effective_speed_limits(self) -> np.ndarray:
+        """nuPlan's rule: a lane's own limit; a lane connector takes the largest limit of its incoming and outgoing
+        lanes (its own where it has no neighbours). NaN = unknown (no speed-limit violation is counted there)."""
+        own = self.lanes.speed_limit_mps.copy()
+        if self.num_lanes == 0:
+            return own
+        neighbours: List[List[int]] = [[] for _ in range(self.num_lanes)]
+        for i, succ in enumerate(self.successors):
+            for j in succ:
+                neighbours[i].append(int(j))
+                neighbours[int(j)].append(i)
+        out = own.copy()
+        for i in np.flatnonzero(self.lanes.is_connector):
+            limits = own[neighbours[i]] if neighbours[i] else own[[i]]
+            out[i] = np.nan if np.isnan(limits).any() or len(limits) == 0 else limits.max()
+        return out
+
+    def lanes_containing(self, points_xy: np.ndarray) -> np.ndarray:
+        """``(N, E)`` bool: point ``n`` lies in (or on the boundary of) lane polygon ``e``."""
+        points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+        inside = np.zeros((len(points), self.num_lanes), dtype=bool)
+        if self.lane_tree is None or len(points) == 0:
+            return inside
+        point_idx, lane_idx = self.lane_tree.query(shapely.points(points), predicate="intersects")
+        inside[point_idx, lane_idx] = True
+        return inside
+
+    def arc_length_on_lanes(self, points_xy: np.ndarray, lane_index: np.ndarray) -> np.ndarray:
+        """Arc length [m] of the closest centre-line point of lane ``lane_index[n]`` to point ``n`` (0 where -1)."""
+        points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+        lanes = np.asarray(lane_index).reshape(-1)
+        if self.num_lanes == 0 or len(points) == 0:
+            return np.zeros(len(points))
+        s = shapely.line_locate_point(self.centerline_lines[np.maximum(lanes, 0)], shapely.points(points))
+        return np.where(lanes >= 0, s, 0.0)
+
+    def lane_heading_at(self, points_xy: np.ndarray, lane_index: np.ndarray) -> np.ndarray:
+        """Heading [rad] of lane ``lane_index[n]``'s centre line at its point closest to point ``n``."""
+        points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+        lanes = np.maximum(np.asarray(lane_index).reshape(-1), 0)
+        line = self.centerline_points[lanes]
+        seg = np.diff(line, axis=1)
+        valid = np.arange(seg.shape[1])[None, :] < (self.centerline_counts[lanes][:, None] - 1)
+        rel = points[:, None, :] - line[:, :-1]
+        frac = np.clip((rel * seg).sum(-1) / np.maximum((seg**2).sum(-1), 1e-12), 0, 1)
+        dist2 = np.where(valid, ((rel - frac[..., None] * seg) ** 2).sum(-1), np.inf)
+        best = np.argmin(dist2, axis=1)
+        chosen = seg[np.arange(len(points)), best]
+        return np.arctan2(chosen[:, 1], chosen[:, 0])
+
+    # ---------------------------------------------------------------------------------------- drivable area
+    def outside_drivable(self, points_xy: np.ndarray, tolerance_m: float) -> np.ndarray:
+        """``(N,)`` bool: the point is farther than ``tolerance_m`` from every drivable-area polygon."""
+        points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+        far = np.ones(len(points), dtype=bool)
+        if self.drivable_tree is None:
+            return np.zeros(len(points), dtype=bool)
+        if len(points):
+            near, _ = self.drivable_tree.query_nearest(shapely.points(points), max_distance=tolerance_m)
+            far[near] = False
+        return far
+
+    # ------------------------------------------------------------------------------------------ route path
+    def _start_lane(self, scene: Scene) -> Optional[int]:
+        if self.num_lanes == 0:
+            return None
+        pose = scene.ego.current_pose
+        point = pose[None, :2]
+        containing = np.flatnonzero(self.lanes_containing(point)[0])
+        candidates = containing
+        if len(candidates) == 0:
+            dist = self.lanes.centerlines.min_distance_to(pose[:2])
+            candidates = np.flatnonzero(dist <= self.config.start_lane_search_m)
+        if len(candidates) == 0:
+            return None
+        heading = self.lane_heading_at(np.repeat(point, len(candidates), 0), candidates)
+        aligned = np.abs(_wrap(heading - pose[2])) <= self.config.start_lane_heading_rad
+        candidates = candidates[aligned]
+        if len(candidates) == 0:
+            return None
+        s = self.arc_length_on_lanes(np.repeat(point, len(candidates), 0), candidates)
+        nearest = shapely.get_coordinates(shapely.line_interpolate_point(self.centerline_lines[candidates], s))
+        offset = np.linalg.norm(nearest - point, axis=1)
+        on_route = self.lanes.on_route[candidates]
+        order = np.lexsort((offset, ~on_route))
+        return int(candidates[order[0]])
+
+    def _route_path(self, scene: Scene) -> Optional[ReferencePath]:
+        start = self._start_lane(scene)
+        if start is None:
+            return None
+        chain = [start]
+        length = 0.0
+        visited = {start}
+        while length < self.config.path_length_m + 100.0:
+            line = self.centerline_points[chain[-1], : self.centerline_counts[chain[-1]]]
+            length += float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+            nexts = [int(j) for j in self.successors[chain[-1]] if int(j) not in visited]
+            if not nexts:
+                break
+            on_route = [j for j in nexts if self.lanes.on_route[j]]
+            chosen = (on_route or nexts)[0]
+            chain.append(chosen)
+            visited.add(chosen)
+        pieces, owners = [], []
+        for k, lane in enumerate(chain):
+            line = self.centerline_points[lane, : self.centerline_counts[lane]]
+            if k > 0 and len(pieces) and np.linalg.norm(line[0] - pieces[-1][-1]) < 1e-6:
+                line = line[1:]
+            pieces.append(line)
+            owners.append(np.full(len(line), lane))
+        xy = np.concatenate(pieces)
+        owner = np.concatenate(owners)
+        step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        keep = np.concatenate([[True], step > 1e-6])
+        xy, owner = xy[keep], owner[keep]
+        if len(xy) < 2:
+            return None
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        seg = np.diff(xy, axis=0)
+        heading = np.arctan2(seg[:, 1], seg[:, 0])
+        heading = np.concatenate([heading, heading[-1:]])
+        red = []
+        for k in range(1, len(chain)):
+            lane = chain[k]
+            if self.lanes.is_connector[lane] and self.lanes.traffic_light[lane] == TrafficLightStatus.RED:
+                first = int(np.flatnonzero(owner == lane)[0])
+                red.append(float(arc[max(first - 1, 0)]))  # the junction point belongs to the previous lane
+        return ReferencePath(xy, arc, heading, owner, self.speed_limit_mps[owner], np.array(red))
+
+    def _red_light_boxes(self) -> np.ndarray:
+        """``(R, 4, 2)`` boxes at the entry of every red lane connector on the route (obstacles for the scorer)."""
+        red = (
+            np.flatnonzero(
+                self.lanes.is_connector & self.lanes.on_route & (self.lanes.traffic_light == TrafficLightStatus.RED)
+            )
+            if self.num_lanes
+            else np.zeros(0, np.int64)
+        )
+        if len(red) == 0:
+            return np.zeros((0, 4, 2))
+        length = self.config.red_light_box_length_m
+        heading = self._start_heading[red]
+        direction = np.stack([np.cos(heading), np.sin(heading)], -1)
+        center = self._start_xy[red] + direction * (length / 2.0)
+        return box_corners(
+            center, heading, np.full(len(red), length), np.full(len(red), 2 * self.config.lane_half_width_m)
+        )

@@ -1,0 +1,450 @@
+"""nuPlan's closed-loop metrics over candidate rollouts, and the PDM-style total score.
+
+Each candidate's rollout (LQR tracker + kinematic bicycle, :mod:`nuplan_te_planner.control`) is scored over the
+scoring horizon against the agents' forecasts and the map, with nuPlan's definitions and thresholds
+(``nuplan/planning/metrics/evaluation_metrics/common/`` and ``script/config/common/simulation_metric/``):
+
+* ``no_ego_at_fault_collisions``: the first overlap of the ego box with each agent (SAT on boxes, after a bounding-
+  circle filter) is classified as nuPlan does: ego stopped (<= 0.05 m/s): not at fault; agent stopped or static: at
+  fault; agent behind (> 150 deg from the ego's heading): not at fault; agent touching the front bumper: at fault;
+  otherwise lateral, at fault when the ego is not within one lane or two connected lanes (lane change, off-road).
+  Score ``max(0, 1 - n / (threshold + 1))`` per class (vehicles 0, VRUs 0, objects 1: one object collision = 0.5),
+  multiplied. Agents the ego already overlaps now are ignored (nuPlan counts a track's collision once). Red lights
+  on the route are boxes at the connectors' entry and count like a vehicle (PDM-Closed's rule).
+* ``drivable_area_compliance``: every ego corner within 0.3 m of the drivable area.
+* ``driving_direction_compliance``: movement along the baseline of the lane the ego centre is in, summed over 1 s
+  windows; the worst backward movement < 2 m scores 1, < 6 m 0.5, else 0.
+* ``ego_progress``: progress along the route path, ``min(1, max(p, 2) / max(p_best, 2))`` (0 below -2 m) where
+  ``p_best`` is the best progress among the candidates that pass the multiplicative metrics (nuPlan compares with the
+  expert; a planner has no expert, PDM-Closed compares with the best proposal).
+  ``ego_is_making_progress``: ratio >= 0.2.
+* ``time_to_collision_within_bound``: nuPlan's constant-velocity projection of the ego and of the agents ahead (or not
+  behind, when the ego is between lanes or in an intersection) at every state; a collision within 0.95 s scores 0.
+* ``speed_limit_compliance``: ``max(0, 1 - sum(overspeed) dt / (2.23 m/s * duration))``.
+* ``ego_is_comfortable``: nuPlan's six bounds on Savitzky-Golay filtered signals (scipy, nuPlan's windows). As in
+  nuPlan's simulation the lateral acceleration is the rear-axle one, which the kinematic bicycle keeps at 0.
+
+With ``weighted`` forecasts an agent has several modes: the collision and TTC metrics become expectations over its
+modes (agents independent): ``prod_a (1 - P_a)`` where ``P_a`` is the probability of the at-fault collision (or TTC
+violation) with agent ``a``.
+
+``total = collisions * drivable * direction * making_progress * (5 progress + 5 ttc + 4 speed + 2 comfort) / 16``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, Tuple
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from nuplan_te_planner.control import PACIFICA, Rollout, VehicleParameters
+from nuplan_te_planner.scene import AgentType
+from nuplan_te_planner.scoring.forecasts import AgentForecasts
+from nuplan_te_planner.scoring.geometry import box_corners, polygons_overlap, relative_angle, segment_as_polygon
+from nuplan_te_planner.scoring.scene_map import ScoringMap
+
+MULTIPLICATIVE_METRICS = (
+    "no_ego_at_fault_collisions",
+    "drivable_area_compliance",
+    "driving_direction_compliance",
+    "ego_is_making_progress",
+)
+WEIGHTED_METRICS = ("ego_progress", "time_to_collision_within_bound", "speed_limit_compliance", "ego_is_comfortable")
+METRICS = MULTIPLICATIVE_METRICS + WEIGHTED_METRICS
+
+
+@dataclass(frozen=True)
+class ComfortBounds:
+    """nuPlan's ``ego_is_comfortable`` bounds."""
+
+    min_lon_accel_mps2: float = -4.05
+    max_lon_accel_mps2: float = 2.40
+    max_abs_lat_accel_mps2: float = 4.89
+    max_abs_jerk_mps3: float = 8.37
+    max_abs_lon_jerk_mps3: float = 4.13
+    max_abs_yaw_rate_rps: float = 0.95
+    max_abs_yaw_accel_rps2: float = 1.93
+
+
+@dataclass(frozen=True)
+class ScorerConfig:
+    """Every threshold, multiplier and weight of the candidate score (nuPlan's values by default)."""
+
+    horizon_s: float = 4.0
+    max_violation_vehicle: int = 0
+    max_violation_vru: int = 0
+    max_violation_object: int = 1
+    red_lights_are_obstacles: bool = True
+    stopped_speed_mps: float = 0.05
+    agent_behind_angle_deg: float = 150.0
+    agent_ahead_angle_deg: float = 30.0
+    drivable_area_tolerance_m: float = 0.3
+    driving_direction_compliance_m: float = 2.0
+    driving_direction_violation_m: float = 6.0
+    driving_direction_window_s: float = 1.0
+    progress_threshold_m: float = 2.0
+    making_progress_ratio: float = 0.2
+    ttc_bound_s: float = 0.95
+    ttc_step_s: float = 0.1
+    ttc_stopped_speed_mps: float = 5e-3
+    max_overspeed_mps: float = 2.23
+    comfort: ComfortBounds = field(default_factory=ComfortBounds)
+    weights: Tuple[Tuple[str, float], ...] = (
+        ("ego_progress", 5.0),
+        ("time_to_collision_within_bound", 5.0),
+        ("speed_limit_compliance", 4.0),
+        ("ego_is_comfortable", 2.0),
+    )
+
+    def __post_init__(self) -> None:
+        names = [name for name, _ in self.weights]
+        if sorted(names) != sorted(WEIGHTED_METRICS):
+            raise ValueError(f"weights must name exactly {WEIGHTED_METRICS}, got {names}")
+        if any(w < 0 for _, w in self.weights) or sum(w for _, w in self.weights) <= 0:
+            raise ValueError("weights must be non-negative and not all zero")
+
+
+@dataclass(frozen=True)
+class CandidateScores:
+    """Per-candidate metric scores ``(C,)`` (keys of :data:`METRICS`), the total, and what the emergency stop needs.
+
+    :param progress_m: ``(C,)`` progress along the route path over the horizon [m].
+    :param time_to_at_fault_collision_s: ``(C,)`` first time an at-fault collision is more likely than not [s]
+        (inf if never).
+    """
+
+    metrics: Dict[str, np.ndarray]
+    total: np.ndarray
+    progress_m: np.ndarray
+    time_to_at_fault_collision_s: np.ndarray
+
+    def table(self) -> Dict[str, list]:
+        out = {name: self.metrics[name].round(4).tolist() for name in METRICS}
+        out["total"] = self.total.round(4).tolist()
+        return out
+
+
+def _savgol(values: np.ndarray, window: int, order: int, deriv: int = 0, delta: float = 1.0) -> np.ndarray:
+    window = min(window, values.shape[-1])
+    if window <= order:
+        return np.zeros_like(values) if deriv else values
+    return savgol_filter(values, window_length=window, polyorder=order, deriv=deriv, delta=delta, axis=-1)
+
+
+class CandidateScorer:
+    """Scores rollouts with nuPlan's metrics; see the module docstring."""
+
+    def __init__(self, config: ScorerConfig = ScorerConfig(), vehicle: VehicleParameters = PACIFICA) -> None:
+        self.config = config
+        self.vehicle = vehicle
+
+    def score(
+        self,
+        rollout: Rollout,
+        forecasts: AgentForecasts,
+        scoring_map: ScoringMap,
+    ) -> CandidateScores:
+        cfg = self.config
+        dt = float(rollout.time_s[1] - rollout.time_s[0])
+        steps = rollout.pose.shape[1] - 1
+        if forecasts.num_steps < steps:
+            raise ValueError(f"forecasts cover {forecasts.num_steps} steps, the rollout {steps}")
+        pose = rollout.pose
+        heading = pose[..., 2]
+        center = pose[..., :2] + self.vehicle.rear_axle_to_center_m * np.stack([np.cos(heading), np.sin(heading)], -1)
+        corners = box_corners(center, heading, self.vehicle.length_m, self.vehicle.width_m)  # (C, T+1, 4, 2)
+        c = pose.shape[0]
+
+        areas = self._ego_areas(center, corners, heading, scoring_map)
+        collision, fault_time, fault_events = self._collisions(rollout, center, corners, forecasts, areas, dt)
+        red = self._red_lights(corners, scoring_map, dt)
+        drivable = self._drivable(corners, scoring_map)
+        direction, speed_limit = self._lane_metrics(rollout, center, areas, scoring_map, dt)
+        ttc = self._ttc(rollout, center, corners, forecasts, areas, fault_events, dt)
+        comfort = self._comfort(rollout, dt)
+        progress_m = self._progress(center, heading, scoring_map)
+
+        collision_total = collision * np.where(np.isfinite(red), 0.0, 1.0)
+        safe = (collision_total >= 1.0) & (drivable >= 1.0) & (direction >= 1.0)
+        reference = progress_m[safe].max() if safe.any() else progress_m.max()
+        threshold = cfg.progress_threshold_m
+        ratio = np.minimum(1.0, np.maximum(progress_m, threshold) / max(reference, threshold))
+        ratio = np.where(progress_m < -threshold, 0.0, ratio)
+        making_progress = (ratio >= cfg.making_progress_ratio).astype(np.float64)
+
+        metrics = {
+            "no_ego_at_fault_collisions": collision_total,
+            "drivable_area_compliance": drivable,
+            "driving_direction_compliance": direction,
+            "ego_is_making_progress": making_progress,
+            "ego_progress": ratio,
+            "time_to_collision_within_bound": ttc,
+            "speed_limit_compliance": speed_limit,
+            "ego_is_comfortable": comfort,
+        }
+        weights = dict(cfg.weights)
+        weighted = sum(weights[name] * metrics[name] for name in WEIGHTED_METRICS) / sum(weights.values())
+        multiplier = np.prod([metrics[name] for name in MULTIPLICATIVE_METRICS], axis=0)
+        total = multiplier * weighted
+        time_to_fault = np.minimum(fault_time, red) if c else fault_time
+        return CandidateScores(metrics, total, progress_m, time_to_fault)
+
+    # ------------------------------------------------------------------------------------------------ areas
+    def _ego_areas(self, center, corners, heading, scoring_map: ScoringMap) -> Dict[str, np.ndarray]:
+        """Per (candidate, step): lanes holding the centre, whether the box is in one lane or two connected ones, and
+        whether the centre is on a lane connector (nuPlan's intersection test)."""
+        c, t = center.shape[:2]
+        e = scoring_map.num_lanes
+        points = np.concatenate([center[:, :, None, :], corners], axis=2).reshape(-1, 2)
+        inside = scoring_map.lanes_containing(points).reshape(c, t, 5, e)
+        center_in = inside[:, :, 0]
+        corner_in = inside[:, :, 1:]
+        common = corner_in.all(axis=2).any(axis=-1)
+        pairs = scoring_map.successor_pairs()
+        if len(pairs):
+            joint = corner_in[..., pairs[:, 0]] | corner_in[..., pairs[:, 1]]  # (C, T, 4, K)
+            connected = joint.all(axis=2).any(axis=-1)
+        else:
+            connected = np.zeros((c, t), dtype=bool)
+        in_connector = (
+            (center_in & scoring_map.lanes.is_connector[None, None, :]).any(-1) if e else np.zeros((c, t), bool)
+        )
+        return {
+            "center_in": center_in,
+            "in_one_lane": common | connected,
+            "in_intersection": in_connector,
+        }
+
+    # ------------------------------------------------------------------------------------------- collisions
+    def _agent_corners(self, forecasts: AgentForecasts, steps: int) -> np.ndarray:
+        pose = forecasts.pose[:, :, : steps + 1]
+        size = forecasts.size_m[:, None, None, :]
+        return box_corners(pose[..., :2], pose[..., 2], size[..., 0], size[..., 1])  # (A, M, T+1, 4, 2)
+
+    def _collisions(self, rollout, center, corners, forecasts: AgentForecasts, areas, dt):
+        """Collision multiplier ``(C,)``, time of the first likely at-fault collision ``(C,)`` and the first-collision
+        step per (candidate, agent, mode) ``(C, A, M)`` (``T + 1`` = never)."""
+        cfg = self.config
+        c, t1 = center.shape[:2]
+        a, m = len(forecasts), forecasts.pose.shape[1]
+        never = np.full((c, a, m), t1, dtype=np.int64)
+        if a == 0 or c == 0:
+            return np.ones(c), np.full(c, np.inf), never
+        agent_pose = forecasts.pose[:, :, :t1]
+        agent_corners = self._agent_corners(forecasts, t1 - 1)
+        ego_radius = 0.5 * np.hypot(self.vehicle.length_m, self.vehicle.width_m)
+        agent_radius = 0.5 * np.hypot(forecasts.size_m[:, 0], forecasts.size_m[:, 1])
+        # (C, T+1, A, M) centre distances
+        gap = center[:, :, None, None, :] - np.transpose(agent_pose[..., :2], (2, 0, 1, 3))[None]
+        near = (gap**2).sum(-1) <= (ego_radius + agent_radius[None, None, :, None]) ** 2
+        ci, ti, ai, mi = np.nonzero(near)
+        hit = polygons_overlap(corners[ci, ti], agent_corners[ai, mi, ti])
+        overlap = np.zeros_like(near)
+        overlap[ci[hit], ti[hit], ai[hit], mi[hit]] = True
+        already = overlap[:, 0]  # (C, A, M): overlapping now -> ignored
+        overlap[:, 0] = False
+        overlap &= ~already[:, None]
+        any_hit = overlap.any(axis=1)
+        first = np.where(any_hit, np.argmax(overlap, axis=1), t1)  # (C, A, M)
+        cc, aa, mm = np.nonzero(any_hit)
+        tt = first[cc, aa, mm]
+        ego_speed = np.abs(rollout.speed_mps[cc, tt])
+        agent_speed = forecasts.speed_mps[aa, mm, tt]
+        static = forecasts.agent_type[aa] == AgentType.STATIC_OBJECT
+        ego_stopped = ego_speed <= cfg.stopped_speed_mps
+        agent_stopped = static | (agent_speed <= cfg.stopped_speed_mps)
+        behind = relative_angle(rollout.pose[cc, tt], agent_pose[aa, mm, tt, :2]) > np.deg2rad(
+            cfg.agent_behind_angle_deg
+        )
+        bumper = segment_as_polygon(corners[cc, tt, 0], corners[cc, tt, 3])
+        front = polygons_overlap(bumper, agent_corners[aa, mm, tt])
+        lateral_at_fault = ~areas["in_one_lane"][cc, tt]
+        at_fault = ~ego_stopped & (agent_stopped | (~behind & (front | lateral_at_fault)))
+        fault = np.zeros((c, a, m), dtype=bool)
+        fault[cc[at_fault], aa[at_fault], mm[at_fault]] = True
+
+        prob = forecasts.probability[None]  # (1, A, M)
+        p_fault = (fault * prob).sum(-1)  # (C, A)
+        kind = forecasts.agent_type
+        score = np.ones(c)
+        for members, threshold in (
+            (kind == AgentType.VEHICLE, cfg.max_violation_vehicle),
+            ((kind == AgentType.PEDESTRIAN) | (kind == AgentType.BICYCLE), cfg.max_violation_vru),
+            (kind == AgentType.STATIC_OBJECT, cfg.max_violation_object),
+        ):
+            p = p_fault[:, members]
+            if threshold == 0:
+                score *= np.prod(1.0 - p, axis=1)
+            else:
+                score *= np.maximum(0.0, 1.0 - p.sum(axis=1) / (threshold + 1))
+
+        fault_step = np.where(fault, first, t1)  # (C, A, M)
+        grid = np.arange(t1)
+        cumulative = ((fault_step[..., None] <= grid) * prob[..., None]).sum(axis=2)  # (C, A, T+1)
+        likely = (cumulative >= 0.5).any(axis=1)  # (C, T+1)
+        time_to_fault = np.where(likely.any(axis=1), np.argmax(likely, axis=1) * dt, np.inf)
+        return score, time_to_fault, first
+
+    def _red_lights(self, corners, scoring_map: ScoringMap, dt: float) -> np.ndarray:
+        """Time [s] of the first overlap with a red-light box on the route ``(C,)`` (inf if none)."""
+        c = corners.shape[0]
+        boxes = scoring_map.red_light_corners
+        if not self.config.red_lights_are_obstacles or len(boxes) == 0 or c == 0:
+            return np.full(c, np.inf)
+        hit = polygons_overlap(corners[:, :, None], boxes[None, None])  # (C, T+1, R)
+        hit &= ~hit[:, :1]  # entered before now: not an obstacle any more
+        hit[:, 0] = False
+        any_hit = hit.any(axis=(1, 2))
+        first = np.argmax(hit.any(axis=2), axis=1)
+        return np.where(any_hit, first * dt, np.inf)
+
+    # -------------------------------------------------------------------------------------------- map metrics
+    def _drivable(self, corners, scoring_map: ScoringMap) -> np.ndarray:
+        c, t1 = corners.shape[:2]
+        far = scoring_map.outside_drivable(corners.reshape(-1, 2), self.config.drivable_area_tolerance_m)
+        return (~far.reshape(c, t1 * 4).any(axis=1)).astype(np.float64)
+
+    def _assign_lanes(self, center, heading, center_in, scoring_map: ScoringMap) -> np.ndarray:
+        """Lane of the ego centre per (candidate, step), -1 off the lanes: keep the previous lane while inside it,
+        otherwise prefer its successors, then the best heading-aligned lane (nuPlan's route-consistent choice)."""
+        c, t1, e = center_in.shape
+        lane = np.full((c, t1), -1, dtype=np.int64)
+        if e == 0:
+            return lane
+        succ = np.zeros((e, e), dtype=bool)
+        pairs = scoring_map.successor_pairs()
+        succ[pairs[:, 0], pairs[:, 1]] = True
+        rows = np.arange(c)
+        for k in range(t1):
+            inside = center_in[:, k]
+            previous = lane[:, k - 1] if k else np.full(c, -1)
+            keep = (previous >= 0) & inside[rows, np.maximum(previous, 0)]
+            chosen = np.where(keep, previous, -1)
+            need = np.flatnonzero(~keep & inside.any(axis=1))
+            if len(need):
+                ri, li = np.nonzero(inside[need])
+                point_rows = need[ri]
+                lane_heading = scoring_map.lane_heading_at(center[point_rows, k], li)
+                misalign = np.abs((lane_heading - heading[point_rows, k] + np.pi) % (2 * np.pi) - np.pi)
+                prev = previous[point_rows]
+                is_successor = (prev >= 0) & succ[np.maximum(prev, 0), li]
+                cost = misalign - 10.0 * is_successor
+                order = np.lexsort((cost, point_rows))
+                first_of_row = np.concatenate([[True], point_rows[order][1:] != point_rows[order][:-1]])
+                chosen[point_rows[order][first_of_row]] = li[order][first_of_row]
+            lane[:, k] = chosen
+        return lane
+
+    def _lane_metrics(self, rollout, center, areas, scoring_map: ScoringMap, dt) -> Tuple[np.ndarray, np.ndarray]:
+        cfg = self.config
+        c, t1 = center.shape[:2]
+        lane = self._assign_lanes(center, rollout.pose[..., 2], areas["center_in"], scoring_map)
+        s = scoring_map.arc_length_on_lanes(center.reshape(-1, 2), lane.reshape(-1)).reshape(c, t1)
+        same = (lane[:, 1:] == lane[:, :-1]) & (lane[:, 1:] >= 0)
+        step = np.concatenate([np.zeros((c, 1)), np.where(same, np.diff(s, axis=1), 0.0)], axis=1)
+        n = int(round(cfg.driving_direction_window_s / dt))
+        csum = np.concatenate([np.zeros((c, 1)), np.cumsum(step, axis=1)], axis=1)
+        idx = np.arange(t1)
+        window = csum[:, idx + 1] - csum[:, np.maximum(idx - n, 0)]
+        worst_backwards = np.abs(np.minimum(window.min(axis=1), 0.0))
+        direction = np.where(
+            worst_backwards < cfg.driving_direction_compliance_m,
+            1.0,
+            np.where(worst_backwards < cfg.driving_direction_violation_m, 0.5, 0.0),
+        )
+        limit = np.where(
+            lane >= 0, scoring_map.speed_limit_mps[np.maximum(lane, 0)] if scoring_map.num_lanes else np.nan, np.nan
+        )
+        over = np.where(np.isfinite(limit), np.maximum(np.abs(rollout.speed_mps) - np.nan_to_num(limit), 0.0), 0.0)
+        duration = (t1 - 1) * dt
+        loss = over.sum(axis=1) * dt / (max(cfg.max_overspeed_mps, 1e-3) * max(duration, dt))
+        return direction, np.maximum(0.0, 1.0 - loss)
+
+    def _progress(self, center, heading, scoring_map: ScoringMap) -> np.ndarray:
+        path = scoring_map.route_path
+        if path is None:
+            direction = np.array([np.cos(heading[0, 0]), np.sin(heading[0, 0])])
+            return (center[:, -1] - center[:, 0]) @ direction
+        c = center.shape[0]
+        s, _ = path.project(np.concatenate([center[:, 0], center[:, -1]]))
+        return s[c:] - s[:c]
+
+    # ---------------------------------------------------------------------------------------------------- TTC
+    def _ttc(self, rollout, center, corners, forecasts: AgentForecasts, areas, first_collision, dt) -> np.ndarray:
+        cfg = self.config
+        c, t1 = center.shape[:2]
+        a, m = len(forecasts), forecasts.pose.shape[1]
+        if a == 0 or c == 0:
+            return np.ones(c)
+        taus = np.arange(1, int(np.ceil(cfg.ttc_bound_s / cfg.ttc_step_s))) * cfg.ttc_step_s
+        taus = taus[taus < cfg.ttc_bound_s]
+        ego_speed = np.abs(rollout.speed_mps)
+        agent_pose = np.transpose(forecasts.pose[:, :, :t1], (2, 0, 1, 3))  # (T+1, A, M, 3)
+        agent_speed = np.transpose(forecasts.speed_mps[:, :, :t1], (2, 0, 1))
+        reach = 0.5 * np.hypot(self.vehicle.length_m, self.vehicle.width_m) + 0.5 * np.hypot(
+            forecasts.size_m[:, 0], forecasts.size_m[:, 1]
+        )
+        gap2 = ((center[:, :, None, None, :] - agent_pose[None, ..., :2]) ** 2).sum(-1)  # (C, T+1, A, M)
+        horizon = taus[-1] if len(taus) else 0.0
+        bound = reach[None, None, :, None] + horizon * (ego_speed[:, :, None, None] + agent_speed[None])
+        moving = ego_speed >= cfg.ttc_stopped_speed_mps
+        not_collided = np.arange(t1)[None, :, None, None] < first_collision[:, None]  # (C, T+1, A, M)
+        ci, ti, ai, mi = np.nonzero((gap2 <= bound**2) & moving[:, :, None, None] & not_collided)
+        violation = np.zeros((c, a, m), dtype=bool)
+        if len(ci) and len(taus):
+            angle = relative_angle(rollout.pose[ci, ti], agent_pose[ti, ai, mi, :2])
+            ahead = angle < np.deg2rad(cfg.agent_ahead_angle_deg)
+            open_area = ~areas["in_one_lane"][ci, ti] | areas["in_intersection"][ci, ti]
+            relevant = ahead | (open_area & (angle <= np.deg2rad(cfg.agent_behind_angle_deg)))
+            ci, ti, ai, mi = ci[relevant], ti[relevant], ai[relevant], mi[relevant]
+            ego_dir = np.stack([np.cos(rollout.pose[ci, ti, 2]), np.sin(rollout.pose[ci, ti, 2])], -1)
+            agent_heading = agent_pose[ti, ai, mi, 2]
+            agent_dir = np.stack([np.cos(agent_heading), np.sin(agent_heading)], -1)
+            ego_velocity = ego_speed[ci, ti][:, None] * ego_dir  # (N, 2)
+            agent_velocity = agent_speed[ti, ai, mi][:, None] * agent_dir
+            # Bounding-circle test at every projection time, SAT only where the circles meet.
+            relative = center[ci, ti] - agent_pose[ti, ai, mi, :2]  # (N, 2)
+            moved = relative[:, None, :] + taus[None, :, None] * (ego_velocity - agent_velocity)[:, None, :]
+            ni, ki = np.nonzero((moved**2).sum(-1) <= reach[ai][:, None] ** 2)
+            if len(ni):
+                agent_box = box_corners(
+                    agent_pose[ti[ni], ai[ni], mi[ni], :2],
+                    agent_heading[ni],
+                    forecasts.size_m[ai[ni], 0],
+                    forecasts.size_m[ai[ni], 1],
+                )
+                tau = taus[ki][:, None, None]
+                hit = polygons_overlap(
+                    corners[ci[ni], ti[ni]] + tau * ego_velocity[ni][:, None, :],
+                    agent_box + tau * agent_velocity[ni][:, None, :],
+                )
+                violation[ci[ni][hit], ai[ni][hit], mi[ni][hit]] = True
+        p = (violation * forecasts.probability[None]).sum(-1)  # (C, A)
+        return np.prod(1.0 - p, axis=1)
+
+    # ------------------------------------------------------------------------------------------------ comfort
+    def _comfort(self, rollout: Rollout, dt: float) -> np.ndarray:
+        bounds = self.config.comfort
+        d = self.vehicle.rear_axle_to_center_m
+        lon = rollout.acceleration_mps2 + d * (rollout.yaw_rate_rps**2 + rollout.yaw_acceleration_rps2)
+        lat = np.zeros_like(lon)  # nuPlan's rear-axle lateral acceleration is 0 for the kinematic bicycle
+        lon_f = _savgol(lon, 8, 2)
+        lat_f = _savgol(lat, 8, 2)
+        magnitude_f = _savgol(np.hypot(lon, lat), 8, 2)
+        jerk = _savgol(magnitude_f, 15, 2, deriv=1, delta=dt)
+        lon_jerk = _savgol(lon_f, 15, 2, deriv=1, delta=dt)
+        heading = np.unwrap(rollout.pose[..., 2], axis=-1)
+        yaw_rate = _savgol(heading, 5, 2, deriv=1, delta=dt)
+        yaw_accel = _savgol(heading, 5, 3, deriv=2, delta=dt)
+        ok = (
+            (lon_f >= bounds.min_lon_accel_mps2).all(-1)
+            & (lon_f <= bounds.max_lon_accel_mps2).all(-1)
+            & (np.abs(lat_f) < bounds.max_abs_lat_accel_mps2).all(-1)
+            & (np.abs(jerk) <= bounds.max_abs_jerk_mps3).all(-1)
+            & (np.abs(lon_jerk) <= bounds.max_abs_lon_jerk_mps3).all(-1)
+            & (np.abs(yaw_rate) <= bounds.max_abs_yaw_rate_rps).all(-1)
+            & (np.abs(yaw_accel) <= bounds.max_abs_yaw_accel_rps2).all(-1)
+        )
+        return ok.astype(np.float64)

@@ -1,0 +1,219 @@
+"""The devkit-free planner step: choices on hand-built scenes and a safe trajectory for bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from nuplan_te_planner.model import GameFormer
+from nuplan_te_planner.planner import CANDIDATE_SOURCES, PlannerConfig, TEPlanner
+from nuplan_te_planner.scenarios import AgentSpec, RoadSpec, make_scene, traffic_scene
+from nuplan_te_planner.scene import AgentsHistory, AgentType, LaneSet, MapContext, Scene, TrafficLightStatus
+
+RULES = PlannerConfig(candidate_sources=("centerline",), forecast_mode="constant_velocity")
+
+
+@pytest.fixture(scope="module")
+def planner(model) -> TEPlanner:
+    return TEPlanner(model)
+
+
+def assert_safe_trajectory(result, scene):
+    trajectory = result.trajectory
+    assert trajectory.is_finite()
+    assert trajectory.duration_s >= 8.0 - 1e-9
+    assert trajectory.time_s[0] == pytest.approx(scene.time_s)
+    assert np.allclose(trajectory.pose[0], scene.ego.current_pose)
+    assert np.all(np.diff(trajectory.time_s) > 0)
+
+
+def test_plan_reports_candidates_entropy_and_timings(planner):
+    scene = traffic_scene(20, seed=1)
+    result = planner.plan(scene)
+    assert_safe_trajectory(result, scene)
+    report = result.report
+    assert set(report.candidate_sources) == set(CANDIDATE_SOURCES)
+    assert report.candidate_sources.count("ego_modes") == 6
+    assert len(report.scores.total) == len(report.candidate_sources)
+    assert report.agent_entropy.shape == (3, len(report.agent_tokens))  # levels 0..2, ego + decoded neighbours
+    assert report.agent_tokens[0] == "ego" and len(report.agent_tokens) == 11
+    assert report.frozen_after_level.shape == (len(report.agent_tokens),)
+    assert report.frozen_after_level[0] == -1  # the ego is never frozen by default
+    assert set(report.timings_ms) == {"features", "model", "scoring", "total"}
+    assert report.decision in ("scored", "emergency_stop", "fallback_stop")
+
+
+def test_red_light_stops_the_ego(model):
+    scene = make_scene(ego_speed_mps=8.0, road=RoadSpec(junction_at_m=30.0, junction_light=TrafficLightStatus.RED))
+    result = TEPlanner(model, config=RULES).plan(scene)
+    assert result.report.decision == "scored"
+    front = result.trajectory.pose[:, 0] + 4.049
+    assert front.max() <= 30.0 + 0.5
+    assert result.trajectory.speed_mps[-1] < 0.5
+    green = make_scene(ego_speed_mps=8.0, road=RoadSpec(junction_at_m=30.0))
+    assert TEPlanner(model, config=RULES).plan(green).trajectory.pose[-1, 0] > 60.0
+
+
+def test_a_candidate_that_rear_ends_the_lead_car_is_not_chosen(model):
+    scene = make_scene(ego_speed_mps=10.0, agents=[AgentSpec(26.0, 0.0, 0.0, 0.0)])  # stopped, 26 m ahead
+    result = TEPlanner(model, config=RULES).plan(scene)
+    scores = result.report.scores
+    assert (scores.metrics["no_ego_at_fault_collisions"] == 0.0).sum() >= 3  # the faster proposals brake too late
+    assert result.report.decision == "scored"
+    assert scores.metrics["no_ego_at_fault_collisions"][result.report.chosen] == 1.0
+    assert result.trajectory.pose[:, 0].max() + 4.049 < 26.0 - 2.3
+
+
+def test_stopping_fallback_when_every_candidate_collides(model):
+    scene = make_scene(ego_speed_mps=10.0, agents=[AgentSpec(22.0, 0.0, 0.0, 0.0)])
+    result = TEPlanner(model, config=RULES).plan(scene)
+    assert result.report.decision == "fallback_stop"
+    assert result.trajectory.speed_mps[-1] == 0.0
+    assert result.trajectory.pose[:, 0].max() + 4.049 < 22.0 - 2.3  # braking at 4.05 m/s^2 stops in 12.3 m
+
+
+def test_a_candidate_leaving_the_drivable_area_is_not_chosen(model):
+    scene = make_scene(ego_speed_mps=10.0, road=RoadSpec(lanes=1))
+    result = TEPlanner(model, config=RULES).plan(scene)
+    scores = result.report.scores
+    assert (scores.metrics["drivable_area_compliance"] == 0.0).any()  # the +-1 m offsets on a single lane
+    assert scores.metrics["drivable_area_compliance"][result.report.chosen] == 1.0
+
+
+def test_faster_safe_progress_wins_on_an_empty_road(model):
+    scene = make_scene(ego_speed_mps=12.0)
+    result = TEPlanner(model, config=RULES).plan(scene)
+    scores = result.report.scores
+    chosen = result.report.chosen
+    assert scores.total[chosen] == pytest.approx(scores.total.max())
+    assert scores.progress_m[chosen] >= np.sort(scores.progress_m)[-4]  # among the fastest
+    assert scores.metrics["ego_progress"][chosen] > 0.99
+
+
+def test_thresholds_change_at_run_time(model):
+    planner = TEPlanner(model, config=dataclasses.replace(PlannerConfig(), thresholds=None))
+    scene = traffic_scene(20, seed=2)
+    ungated = planner.plan(scene).report.agent_decodes
+    planner.set_thresholds((1e9, 1e9))
+    frozen = planner.plan(scene).report
+    assert frozen.agent_decodes < ungated
+    assert (frozen.frozen_after_level[1:] == 0).all()
+
+
+class RaisingGameFormer(GameFormer):
+    def forward(self, inputs):
+        raise RuntimeError("simulated model failure")
+
+
+def _bad_scenes():
+    base = make_scene(ego_speed_mps=8.0, agents=[AgentSpec(30.0, 0.0, 0.0, 5.0), AgentSpec(10.0, 3.5, 0.0, 8.0)])
+    no_route_lanes = dataclasses.replace(base.map.lanes, on_route=np.zeros(len(base.map.lanes), dtype=bool))
+    pose = base.agents.pose.copy()
+    pose[-1, 0, 0] = np.nan
+    nan_agents = dataclasses.replace(base.agents, pose=pose)
+    overlap = make_scene(ego_speed_mps=8.0, agents=[AgentSpec(1.5, 0.0, 0.0, 8.0), AgentSpec(3.0, 0.5, 0.3, 0.0)])
+    return {
+        "no agents": make_scene(ego_speed_mps=8.0),
+        "no route": Scene(
+            base.ego, base.agents, MapContext(no_route_lanes, base.map.crosswalks, base.map.drivable_area), ()
+        ),
+        "no map": Scene(base.ego, base.agents, MapContext(LaneSet.empty()), ()),
+        "ego off the map": make_scene(ego_xy=(0.0, 80.0), ego_speed_mps=8.0),
+        "agents overlapping the ego": overlap,
+        "NaN in an agent's state": Scene(base.ego, nan_agents, base.map, base.route_roadblock_ids),
+        "no agents history": Scene(
+            base.ego, AgentsHistory.empty(len(base.ego.time_s)), base.map, base.route_roadblock_ids
+        ),
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad_scenes()))
+def test_bad_input_still_gives_a_safe_trajectory(planner, case):
+    scene = _bad_scenes()[case]
+    result = planner.plan(scene)
+    assert_safe_trajectory(result, scene)
+
+
+def test_nan_agent_is_dropped_and_logged(planner, caplog):
+    scene = _bad_scenes()["NaN in an agent's state"]
+    with caplog.at_level(logging.WARNING, logger="nuplan_te_planner"):
+        result = planner.plan(scene)
+    assert any("non-finite current state" in r for r in result.report.reasons)
+    assert "non-finite current state" in caplog.text
+
+
+def test_ego_off_the_map_stops_and_says_why(planner):
+    result = planner.plan(_bad_scenes()["ego off the map"])
+    assert result.report.decision == "fallback_stop"
+    assert result.trajectory.speed_mps[-1] == 0.0
+    assert result.report.reasons
+
+
+def test_model_exception_is_logged_and_planning_goes_on(caplog):
+    torch.manual_seed(0)
+    planner = TEPlanner(RaisingGameFormer().eval())
+    scene = make_scene(ego_speed_mps=8.0)
+    with caplog.at_level(logging.WARNING, logger="nuplan_te_planner"):
+        result = planner.plan(scene)
+    assert_safe_trajectory(result, scene)
+    assert "simulated model failure" in caplog.text
+    assert set(result.report.candidate_sources) == {"centerline"}
+
+
+def test_model_exception_without_other_candidates_stops():
+    planner = TEPlanner(RaisingGameFormer().eval(), config=PlannerConfig(candidate_sources=("ego_modes",)))
+    scene = make_scene(ego_speed_mps=8.0)
+    result = planner.plan(scene)
+    assert_safe_trajectory(result, scene)
+    assert result.report.decision == "fallback_stop"
+    assert result.trajectory.speed_mps[-1] == 0.0
+
+
+def test_non_finite_model_output_is_not_used(caplog):
+    torch.manual_seed(0)
+    model = GameFormer().eval()
+    with torch.no_grad():
+        for parameter in model.planner.parameters():
+            parameter.fill_(float("nan"))
+    scene = make_scene(ego_speed_mps=8.0)
+    with caplog.at_level(logging.WARNING, logger="nuplan_te_planner"):
+        result = TEPlanner(model).plan(scene)
+    assert_safe_trajectory(result, scene)
+    assert "non-finite" in caplog.text
+
+
+def test_non_finite_ego_is_a_clear_error(planner):
+    scene = make_scene(ego_speed_mps=8.0)
+    pose = scene.ego.pose.copy()
+    pose[-1, 0] = np.nan
+    broken = Scene(dataclasses.replace(scene.ego, pose=pose), scene.agents, scene.map, scene.route_roadblock_ids)
+    with pytest.raises(ValueError, match="ego"):
+        planner.plan(broken)
+
+
+def test_static_objects_and_pedestrians_are_scored(model):
+    scene = make_scene(
+        ego_speed_mps=6.0,
+        agents=[
+            AgentSpec(20.0, 0.0, 0.0, 0.0, AgentType.STATIC_OBJECT, 0.5, 0.5),
+            AgentSpec(12.0, 3.5, 0.0, 1.0, AgentType.PEDESTRIAN, 0.6, 0.6),
+        ],
+    )
+    result = TEPlanner(model, config=RULES).plan(scene)
+    assert_safe_trajectory(result, scene)
+    assert result.report.scores.metrics["no_ego_at_fault_collisions"][result.report.chosen] == 1.0
+
+
+def test_config_is_validated():
+    with pytest.raises(ValueError, match="candidate_sources"):
+        PlannerConfig(candidate_sources=("magic",))
+    with pytest.raises(ValueError, match="forecast_mode"):
+        PlannerConfig(forecast_mode="psychic")
+    with pytest.raises(ValueError, match="8 s"):
+        PlannerConfig(trajectory_horizon_s=4.0)
+    with pytest.raises(ValueError, match="model or a checkpoint"):
+        TEPlanner()

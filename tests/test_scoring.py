@@ -1,0 +1,132 @@
+"""nuPlan's metrics on hand-built scenes and candidates (LQR + bicycle rollouts, constant-velocity agents)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nuplan_te_planner.control import EgoDynamicState, simulate_tracking
+from nuplan_te_planner.scenarios import AgentSpec, RoadSpec, make_scene
+from nuplan_te_planner.scene import AgentType, TrafficLightStatus
+from nuplan_te_planner.scoring import (
+    AgentForecasts,
+    CandidateScorer,
+    ScorerConfig,
+    ScoringMap,
+    constant_velocity_forecasts,
+)
+
+DT = 0.1
+
+
+def profile(speed0: float, accel: float = 0.0, y_rate: float = 0.0, y_start: float = 0.0, x_start: float = 0.0):
+    """Rear-axle poses over 8 s: along +x from speed0 with a constant acceleration (stopping at 0), drifting
+    sideways at y_rate [m/s]."""
+    t = np.arange(81) * DT
+    stop = np.inf if accel >= 0 else speed0 / -accel
+    tt = np.minimum(t, stop)
+    x = x_start + speed0 * tt + 0.5 * accel * tt**2
+    y = y_start + y_rate * t
+    heading = np.full_like(t, np.arctan2(y_rate, max(speed0, 1e-3))) if y_rate else np.zeros_like(t)
+    heading[0] = 0.0
+    return np.stack([x, y, heading], axis=1)
+
+
+def score(scene, candidates, forecasts=None, config=None):
+    config = config or ScorerConfig()
+    ego = scene.ego
+    state = EgoDynamicState(ego.current_pose, float(ego.velocity_body[-1, 0]))
+    rollout = simulate_tracking(np.stack(candidates), state, int(round(config.horizon_s / DT)))
+    forecasts = forecasts if forecasts is not None else constant_velocity_forecasts(scene, 40, DT)
+    return CandidateScorer(config).score(rollout, forecasts, ScoringMap(scene))
+
+
+def test_rear_ending_a_stopped_car_scores_zero_and_braking_does_not():
+    scene = make_scene(ego_speed_mps=10.0, agents=[AgentSpec(25.0, 0.0, 0.0, 0.0)])
+    result = score(scene, [profile(10.0), profile(10.0, accel=-4.0)])
+    assert result.metrics["no_ego_at_fault_collisions"].tolist() == [0.0, 1.0]
+    assert result.total[0] == 0.0 and result.total[1] > 0.5
+    assert result.time_to_at_fault_collision_s[0] < 2.0 and np.isinf(result.time_to_at_fault_collision_s[1])
+
+
+def test_being_rear_ended_is_not_at_fault():
+    scene = make_scene(ego_speed_mps=5.0, agents=[AgentSpec(-7.0, 0.0, 0.0, 12.0)])
+    result = score(scene, [profile(5.0)])
+    assert result.metrics["no_ego_at_fault_collisions"][0] == 1.0
+
+
+def test_object_collision_costs_half():
+    scene = make_scene(ego_speed_mps=8.0, agents=[AgentSpec(20.0, 0.0, 0.0, 0.0, AgentType.STATIC_OBJECT, 0.5, 0.5)])
+    assert score(scene, [profile(8.0)]).metrics["no_ego_at_fault_collisions"][0] == 0.5
+
+
+def test_leaving_the_drivable_area_scores_zero():
+    scene = make_scene(ego_speed_mps=10.0)
+    result = score(scene, [profile(10.0), profile(10.0, y_rate=-1.5)])
+    assert result.metrics["drivable_area_compliance"].tolist() == [1.0, 0.0]
+    assert result.total[1] == 0.0 < result.total[0]
+
+
+@pytest.mark.parametrize("speed, expected", [(10.0, 0.0), (4.0, 0.5), (1.5, 1.0)])
+def test_driving_against_traffic_costs_what_nuplan_charges(speed, expected):
+    road = RoadSpec(lanes=1, opposite_lanes=1)
+    scene = make_scene(ego_xy=(0.0, 3.5), ego_speed_mps=speed, road=road)
+    result = score(scene, [profile(speed, y_start=3.5)])
+    # one second of driving along -baseline: 10 m -> 0, 4 m -> 0.5 (between 2 and 6 m), 1.5 m -> 1
+    assert result.metrics["driving_direction_compliance"][0] == expected
+
+
+def test_faster_safe_progress_scores_higher():
+    scene = make_scene(ego_speed_mps=10.0)
+    result = score(scene, [profile(10.0), profile(10.0, accel=-1.0)])
+    assert result.metrics["ego_progress"][0] == 1.0
+    assert result.metrics["ego_progress"][1] == pytest.approx(result.progress_m[1] / result.progress_m[0], rel=1e-6)
+    assert result.total[0] > result.total[1]
+
+
+# nuPlan: 1 - sum(overspeed over the 41 states) * dt / (2.23 m/s * 4 s)
+@pytest.mark.parametrize("speed, expected", [(16.0, 1.0 - 41 * 0.1 * 1.0 / (2.23 * 4.0)), (20.0, 0.0), (14.0, 1.0)])
+def test_speed_limit_compliance_is_nuplans_formula(speed, expected):
+    scene = make_scene(ego_speed_mps=speed, road=RoadSpec(speed_limit_mps=15.0))
+    result = score(scene, [profile(speed)])
+    assert result.metrics["speed_limit_compliance"][0] == pytest.approx(expected, abs=1e-6)
+
+
+def test_hard_braking_is_not_comfortable():
+    scene = make_scene(ego_speed_mps=12.0)
+    result = score(scene, [profile(12.0), profile(12.0, accel=-6.0)])
+    assert result.metrics["ego_is_comfortable"].tolist() == [1.0, 0.0]
+
+
+def test_closing_in_fast_on_a_slow_car_violates_ttc():
+    scene = make_scene(ego_speed_mps=12.0, agents=[AgentSpec(16.0, 0.0, 0.0, 4.0)])
+    result = score(scene, [profile(12.0, accel=-4.0), profile(4.0)])
+    assert result.metrics["time_to_collision_within_bound"][1] == 1.0
+    assert result.metrics["time_to_collision_within_bound"][0] == 0.0
+
+
+def test_red_light_on_the_route_is_an_obstacle():
+    road = RoadSpec(junction_at_m=30.0, junction_light=TrafficLightStatus.RED)
+    scene = make_scene(ego_speed_mps=8.0, road=road)
+    result = score(scene, [profile(8.0), profile(8.0, accel=-(8.0**2) / (2 * 24.0))])
+    assert result.metrics["no_ego_at_fault_collisions"].tolist() == [0.0, 1.0]
+    green = make_scene(ego_speed_mps=8.0, road=RoadSpec(junction_at_m=30.0))
+    assert score(green, [profile(8.0)]).metrics["no_ego_at_fault_collisions"][0] == 1.0
+
+
+def test_weighted_forecasts_give_the_expected_collision_score():
+    scene = make_scene(ego_speed_mps=10.0)
+    t = np.arange(41) * DT
+    in_lane = np.stack([np.full_like(t, 25.0), np.zeros_like(t), np.zeros_like(t)], -1)  # stopped ahead
+    aside = in_lane + np.array([0.0, -20.0, 0.0])
+    forecasts = AgentForecasts(
+        ("a",),
+        np.array([AgentType.VEHICLE]),
+        np.array([[4.6, 1.9]]),
+        np.stack([in_lane, aside])[None],
+        np.zeros((1, 2, 41)),
+        np.array([[0.3, 0.7]]),
+        np.array([True]),
+    )
+    result = score(scene, [profile(10.0)], forecasts=forecasts)
+    assert result.metrics["no_ego_at_fault_collisions"][0] == pytest.approx(0.7)
