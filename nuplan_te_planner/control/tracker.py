@@ -180,6 +180,34 @@ def fit_velocity_curvature_profiles(
     return velocity, acceleration, curvature, curvature_rate
 
 
+@lru_cache(maxsize=8)
+def _horizon_sums(n: int) -> Tuple[float, ...]:
+    """Sums over the lateral LQR's horizon ``k = 0..n-1`` used by its closed form."""
+    k = np.arange(n, dtype=np.float64)
+    t1 = k * (k - 1) / 2  # sum_{j<k} j
+    t2 = (k - 1) * k * (2 * k - 1) / 6  # sum_{j<k} j^2
+    return (
+        float(n),
+        float(k.sum()),
+        float((k**2).sum()),
+        float(t1.sum()),
+        float((k * t1).sum()),
+        float(t2.sum()),
+        float((k * t2).sum()),
+    )
+
+
+@lru_cache(maxsize=8)
+def _after_coefficients(n: int) -> Tuple[np.ndarray, np.ndarray]:
+    """``sum_{k>j} a_k = alpha * c1_j + beta * c2_j`` for ``a_k = alpha + beta k``."""
+    k = np.arange(n, dtype=np.float64)
+    c1 = n - 1 - k
+    c2 = k.sum() - np.cumsum(k)
+    c1.setflags(write=False)
+    c2.setflags(write=False)
+    return c1, c2
+
+
 def _lateral_command(
     lateral_state: np.ndarray,
     velocity0: np.ndarray,
@@ -188,35 +216,35 @@ def _lateral_command(
     config: LQRConfig,
     wheel_base_m: float,
 ) -> np.ndarray:
-    """Steering-rate command of nuPlan's lateral LQR, ``(C,)``; the N-step affine model in closed form.
+    """Steering-rate command of nuPlan's lateral LQR, ``(C,)``, with the N-step affine model in closed form.
 
-    The per-step model is e' = e + a_k psi, psi' = psi + b_k delta + h_k, delta' = delta + dt u with
-    a_k = v_k dt, b_k = v_k dt / L, h_k = -v_k kappa_k dt.
+    nuPlan multiplies N per-step matrices; per step k the model is e' = e + a_k psi, psi' = psi + b_k delta + h_k,
+    delta' = delta + dt u with a_k = v_k dt, b_k = a_k / L, h_k = -a_k kappa_k and v_k = v_0 + accel dt k, so
+    a_k = alpha + beta k is linear in k and every sum but the curvature term has a closed form.
     """
     dt = config.discretization_time_s
     n = config.tracking_horizon
-    steps = np.arange(n, dtype=np.float64)
-    velocity = velocity0[:, None] + acceleration_cmd[:, None] * dt * steps[None]  # (C, N)
-    a = velocity * dt
-    b = velocity * dt / wheel_base_m
-    h = -velocity * curvature_window * dt
-    b_before = np.cumsum(b, axis=1) - b  # sum_{j<k} b_j
-    h_before = np.cumsum(h, axis=1) - h
-    bj_before = np.cumsum(b * steps * dt, axis=1) - b * steps * dt  # sum_{j<k} b_j j dt
+    s0, s1, s2, st1, skt1, st2, skt2 = _horizon_sums(n)
+    c1, c2 = _after_coefficients(n)
+    inv_l = 1.0 / wheel_base_m
+    alpha = velocity0 * dt
+    beta = acceleration_cmd * dt * dt
     e0, psi0, delta0 = lateral_state[:, 0], lateral_state[:, 1], lateral_state[:, 2]
-    psi_free = psi0[:, None] + delta0[:, None] * b_before + h_before  # (C, N) heading error at k, u = 0
-    free = np.stack(
-        [
-            e0 + np.sum(a * psi_free, axis=1),
-            psi0 + delta0 * b.sum(axis=1) + h.sum(axis=1),
-            delta0,
-        ],
-        axis=1,
-    )
-    gain = np.stack([np.sum(a * bj_before, axis=1), np.sum(b * steps * dt, axis=1), np.full_like(e0, n * dt)], axis=1)
-    free[:, 1:] = _principal_value(free[:, 1:])
-    q = np.asarray(config.q_lateral, dtype=np.float64)
-    return -np.sum(q * gain * free, axis=1) / (np.sum(q * gain * gain, axis=1) + config.r_lateral)
+    a = alpha[:, None] + beta[:, None] * np.arange(n)
+    h = -a * curvature_window  # (C, N)
+    sum_a = alpha * s0 + beta * s1
+    a_times_b_before = inv_l * (alpha * alpha * s1 + alpha * beta * (st1 + s2) + beta * beta * skt1)
+    a_times_h_before = np.sum(h * (alpha[:, None] * c1 + beta[:, None] * c2), axis=1)
+    free_e = e0 + psi0 * sum_a + delta0 * a_times_b_before + a_times_h_before
+    free_psi = _principal_value(psi0 + delta0 * sum_a * inv_l + h.sum(axis=1))
+    free_delta = _principal_value(delta0)
+    gain_e = dt * inv_l * (alpha * alpha * st1 + alpha * beta * (skt1 + st2) + beta * beta * skt2)
+    gain_psi = dt * inv_l * (alpha * s1 + beta * s2)
+    gain_delta = n * dt
+    q_e, q_psi, q_delta = config.q_lateral
+    numerator = q_e * gain_e * free_e + q_psi * gain_psi * free_psi + q_delta * gain_delta * free_delta
+    denominator = q_e * gain_e**2 + q_psi * gain_psi**2 + q_delta * gain_delta**2 + config.r_lateral
+    return -numerator / denominator
 
 
 def simulate_tracking(

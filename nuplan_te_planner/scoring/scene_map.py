@@ -208,23 +208,31 @@ class ScoringMap:
             out[i] = np.nan if np.isnan(limits).any() or len(limits) == 0 else limits.max()
         return out
 
-    def lanes_containing(self, points_xy: np.ndarray) -> np.ndarray:
-        """``(N, E)`` bool: point ``n`` lies in (or on the boundary of) lane polygon ``e``."""
+    def lanes_containing(self, points_xy: np.ndarray, geometries: Optional[np.ndarray] = None) -> np.ndarray:
+        """``(N, E)`` bool: point ``n`` lies in (or on the boundary of) lane polygon ``e``.
+
+        :param geometries: the same points as shapely Points, when the caller already has them.
+        """
         points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
         inside = np.zeros((len(points), self.num_lanes), dtype=bool)
         if self.lane_tree is None or len(points) == 0:
             return inside
-        point_idx, lane_idx = self.lane_tree.query(shapely.points(points), predicate="intersects")
+        geometries = shapely.points(points) if geometries is None else geometries
+        point_idx, lane_idx = self.lane_tree.query(geometries, predicate="intersects")
         inside[point_idx, lane_idx] = True
         return inside
 
-    def arc_length_on_lanes(self, points_xy: np.ndarray, lane_index: np.ndarray) -> np.ndarray:
-        """Arc length [m] of the closest centre-line point of lane ``lane_index[n]`` to point ``n`` (0 where -1)."""
+    def arc_length_on_lanes(
+        self, points_xy: np.ndarray, lane_index: np.ndarray, geometries: Optional[np.ndarray] = None
+    ) -> np.ndarray:
+        """Arc length [m] of the closest centre-line point of lane ``lane_index[n]`` to point ``n`` (0 where -1),
+        as nuPlan's ``baseline_path.linestring.project``."""
         points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
         lanes = np.asarray(lane_index).reshape(-1)
         if self.num_lanes == 0 or len(points) == 0:
             return np.zeros(len(points))
-        s = shapely.line_locate_point(self.centerline_lines[np.maximum(lanes, 0)], shapely.points(points))
+        geometries = shapely.points(points) if geometries is None else geometries
+        s = shapely.line_locate_point(self.centerline_lines[np.maximum(lanes, 0)], geometries)
         return np.where(lanes >= 0, s, 0.0)
 
     def lane_heading_at(self, points_xy: np.ndarray, lane_index: np.ndarray) -> np.ndarray:
@@ -242,14 +250,17 @@ class ScoringMap:
         return np.arctan2(chosen[:, 1], chosen[:, 0])
 
     # ---------------------------------------------------------------------------------------- drivable area
-    def outside_drivable(self, points_xy: np.ndarray, tolerance_m: float) -> np.ndarray:
+    def outside_drivable(
+        self, points_xy: np.ndarray, tolerance_m: float, geometries: Optional[np.ndarray] = None
+    ) -> np.ndarray:
         """``(N,)`` bool: the point is farther than ``tolerance_m`` from every drivable-area polygon."""
         points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
         far = np.ones(len(points), dtype=bool)
         if self.drivable_tree is None:
             return np.zeros(len(points), dtype=bool)
         if len(points):
-            near, _ = self.drivable_tree.query_nearest(shapely.points(points), max_distance=tolerance_m)
+            geometries = shapely.points(points) if geometries is None else geometries
+            near, _ = self.drivable_tree.query_nearest(geometries, max_distance=tolerance_m)
             far[near] = False
         return far
 

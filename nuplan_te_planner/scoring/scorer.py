@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from typing import Dict, Tuple
 
 import numpy as np
+import shapely
 from scipy.signal import savgol_filter
 
 from nuplan_te_planner.control import PACIFICA, Rollout, VehicleParameters
@@ -160,7 +161,7 @@ class CandidateScorer:
         areas = self._ego_areas(center, corners, heading, scoring_map)
         collision, fault_time, fault_events = self._collisions(rollout, center, corners, forecasts, areas, dt)
         red = self._red_lights(corners, scoring_map, dt)
-        drivable = self._drivable(corners, scoring_map)
+        drivable = self._drivable(areas, scoring_map)
         direction, speed_limit = self._lane_metrics(rollout, center, areas, scoring_map, dt)
         ttc = self._ttc(rollout, center, corners, forecasts, areas, fault_events, dt)
         comfort = self._comfort(rollout, dt)
@@ -198,7 +199,8 @@ class CandidateScorer:
         c, t = center.shape[:2]
         e = scoring_map.num_lanes
         points = np.concatenate([center[:, :, None, :], corners], axis=2).reshape(-1, 2)
-        inside = scoring_map.lanes_containing(points).reshape(c, t, 5, e)
+        geometries = shapely.points(points)  # built once: lanes, drivable area and arc lengths reuse them
+        inside = scoring_map.lanes_containing(points, geometries).reshape(c, t, 5, e)
         center_in = inside[:, :, 0]
         corner_in = inside[:, :, 1:]
         common = corner_in.all(axis=2).any(axis=-1)
@@ -212,6 +214,9 @@ class CandidateScorer:
             (center_in & scoring_map.lanes.is_connector[None, None, :]).any(-1) if e else np.zeros((c, t), bool)
         )
         return {
+            "points": points.reshape(c, t, 5, 2),
+            "geometries": geometries.reshape(c, t, 5),
+            "in_any_lane": inside.any(-1),
             "center_in": center_in,
             "in_one_lane": common | connected,
             "in_intersection": in_connector,
@@ -301,10 +306,20 @@ class CandidateScorer:
         return np.where(any_hit, first * dt, np.inf)
 
     # -------------------------------------------------------------------------------------------- map metrics
-    def _drivable(self, corners, scoring_map: ScoringMap) -> np.ndarray:
-        c, t1 = corners.shape[:2]
-        far = scoring_map.outside_drivable(corners.reshape(-1, 2), self.config.drivable_area_tolerance_m)
-        return (~far.reshape(c, t1 * 4).any(axis=1)).astype(np.float64)
+    def _drivable(self, areas, scoring_map: ScoringMap) -> np.ndarray:
+        """Every corner within the tolerance of the drivable area. Corners inside a lane polygon are on it (lanes lie
+        within nuPlan's drivable area); only the others are measured against the drivable-area polygons."""
+        corners_in_lane = areas["in_any_lane"][:, :, 1:]
+        c = corners_in_lane.shape[0]
+        far = np.zeros(corners_in_lane.shape, dtype=bool)
+        check = ~corners_in_lane
+        if check.any():
+            far[check] = scoring_map.outside_drivable(
+                areas["points"][:, :, 1:][check],
+                self.config.drivable_area_tolerance_m,
+                areas["geometries"][:, :, 1:][check],
+            )
+        return (~far.reshape(c, -1).any(axis=1)).astype(np.float64)
 
     def _assign_lanes(self, center, heading, center_in, scoring_map: ScoringMap) -> np.ndarray:
         """Lane of the ego centre per (candidate, step), -1 off the lanes: keep the previous lane while inside it,
@@ -341,7 +356,9 @@ class CandidateScorer:
         cfg = self.config
         c, t1 = center.shape[:2]
         lane = self._assign_lanes(center, rollout.pose[..., 2], areas["center_in"], scoring_map)
-        s = scoring_map.arc_length_on_lanes(center.reshape(-1, 2), lane.reshape(-1)).reshape(c, t1)
+        s = scoring_map.arc_length_on_lanes(
+            center.reshape(-1, 2), lane.reshape(-1), areas["geometries"][:, :, 0].reshape(-1)
+        ).reshape(c, t1)
         same = (lane[:, 1:] == lane[:, :-1]) & (lane[:, 1:] >= 0)
         step = np.concatenate([np.zeros((c, 1)), np.where(same, np.diff(s, axis=1), 0.0)], axis=1)
         n = int(round(cfg.driving_direction_window_s / dt))
