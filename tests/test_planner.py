@@ -217,3 +217,16 @@ def test_config_is_validated():
         PlannerConfig(trajectory_horizon_s=4.0)
     with pytest.raises(ValueError, match="model or a checkpoint"):
         TEPlanner()
+
+
+def test_emergency_stop_before_an_unavoidable_object_at_low_speed(model):
+    # every proposal touches the cone within 2 s (an object collision costs 0.5, so they still score above 0)
+    cone = AgentSpec(6.0, 0.0, 0.0, 0.0, AgentType.STATIC_OBJECT, 0.5, 0.5)
+    scene = make_scene(ego_speed_mps=4.0, agents=[cone])
+    result = TEPlanner(model, config=RULES).plan(scene)
+    assert result.report.decision == "emergency_stop"
+    assert any("emergency stop" in r for r in result.report.reasons)
+    assert result.trajectory.speed_mps[-1] == 0.0
+    assert result.trajectory.acceleration_mps2[0] == pytest.approx(-4.05)
+    faster = make_scene(ego_speed_mps=8.0, agents=[AgentSpec(40.0, 0.0, 0.0, 0.0, AgentType.STATIC_OBJECT, 0.5, 0.5)])
+    assert TEPlanner(model, config=RULES).plan(faster).report.decision == "scored"
