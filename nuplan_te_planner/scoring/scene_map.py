@@ -45,11 +45,16 @@ class MapConfig:
 
 
 def _rings_to_polygons(rings: PolylineSet) -> np.ndarray:
-    polygons = []
-    for i in range(len(rings)):
-        ring = rings.element(i)
-        polygons.append(shapely.make_valid(shapely.Polygon(ring)) if len(ring) >= 3 else shapely.Polygon())
-    return np.array(polygons, dtype=object)
+    """Exterior rings -> valid shapely polygons (vectorised; rings with fewer than 3 points become empty)."""
+    if len(rings) == 0:
+        return np.zeros(0, dtype=object)
+    usable = rings.lengths >= 3
+    polygons = np.array([shapely.Polygon()] * len(rings), dtype=object)
+    if usable.any():
+        subset = rings if usable.all() else rings.subset(np.flatnonzero(usable))
+        ring_geoms = shapely.linearrings(subset.points_xy, indices=subset.element_index)
+        polygons[usable] = shapely.make_valid(shapely.polygons(ring_geoms))
+    return polygons
 
 
 def _wrap(angle: np.ndarray) -> np.ndarray:

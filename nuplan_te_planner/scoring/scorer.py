@@ -34,7 +34,7 @@ violation) with agent ``a``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 import shapely
@@ -146,7 +146,13 @@ class CandidateScorer:
         rollout: Rollout,
         forecasts: AgentForecasts,
         scoring_map: ScoringMap,
+        reference_progress_m: Optional[float] = None,
     ) -> CandidateScores:
+        """Score every candidate of ``rollout``.
+
+        :param reference_progress_m: progress [m] that ``ego_progress`` is normalised by (nuPlan: the expert's over the
+            run); by default the best progress among the candidates that pass the multipliers.
+        """
         cfg = self.config
         dt = float(rollout.time_s[1] - rollout.time_s[0])
         steps = rollout.pose.shape[1] - 1
@@ -169,7 +175,10 @@ class CandidateScorer:
 
         collision_total = collision * np.where(np.isfinite(red), 0.0, 1.0)
         safe = (collision_total >= 1.0) & (drivable >= 1.0) & (direction >= 1.0)
-        reference = progress_m[safe].max() if safe.any() else progress_m.max()
+        if reference_progress_m is not None:
+            reference = float(reference_progress_m)
+        else:
+            reference = progress_m[safe].max() if safe.any() else progress_m.max()
         threshold = cfg.progress_threshold_m
         ratio = np.minimum(1.0, np.maximum(progress_m, threshold) / max(reference, threshold))
         ratio = np.where(progress_m < -threshold, 0.0, ratio)
@@ -191,6 +200,12 @@ class CandidateScorer:
         total = multiplier * weighted
         time_to_fault = np.minimum(fault_time, red) if c else fault_time
         return CandidateScores(metrics, total, progress_m, time_to_fault)
+
+    def progress_m(self, pose: np.ndarray, scoring_map: ScoringMap) -> np.ndarray:
+        """Progress [m] along the route path of rear-axle pose sequences ``(C, T, 3)`` (their box centres)."""
+        heading = pose[..., 2]
+        center = pose[..., :2] + self.vehicle.rear_axle_to_center_m * np.stack([np.cos(heading), np.sin(heading)], -1)
+        return self._progress(center, heading, scoring_map)
 
     # ------------------------------------------------------------------------------------------------ areas
     def _ego_areas(self, center, corners, heading, scoring_map: ScoringMap) -> Dict[str, np.ndarray]:
