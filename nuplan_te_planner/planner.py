@@ -167,6 +167,8 @@ class PlanReport:
     :param agent_decodes: agent-decodes the gated decoder ran.
     :param timings_ms: ``features``, ``model``, ``scoring`` and ``total`` wall time.
     :param reasons: what was logged (fallbacks, dropped agents, map gaps).
+    :param candidate_poses: ``(C, 81, 3)`` the candidates (rear axle, global frame), for inspection and pictures.
+    :param forecast_tokens: / :param forecast_pose: ``(A, M, T + 1, 3)`` the agents' futures the scorer used.
     """
 
     decision: str = "fallback_stop"
@@ -180,6 +182,9 @@ class PlanReport:
     agent_decodes: int = 0
     timings_ms: Dict[str, float] = field(default_factory=dict)
     reasons: List[str] = field(default_factory=list)
+    candidate_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    forecast_tokens: Tuple[str, ...] = ()
+    forecast_pose: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0, 3)))
 
 
 @dataclass(frozen=True)
@@ -303,6 +308,7 @@ class TEPlanner:
             )
         else:
             forecasts = constant_velocity_forecasts(scene, forecast_steps, cfg.dt_s)
+        report.forecast_tokens, report.forecast_pose = forecasts.track_tokens, forecasts.pose
         scoring_map = ScoringMap(scene, cfg.map)
         for message in scoring_map.warnings:
             self._note(report, message)
@@ -388,6 +394,7 @@ class TEPlanner:
             self._note(report, "no candidate trajectories (no model output and no route for proposals); stopping")
             return self._stop(scene, ego_state, times, scoring_map, report, "fallback_stop")
         poses = np.concatenate(candidates, axis=0)
+        report.candidate_poses = poses
         report.candidate_prior = np.concatenate(prior)
         finite = np.isfinite(poses).all(axis=(1, 2))
         if not finite.all():

@@ -1,0 +1,91 @@
+"""``te-planner``: simulate the built-in Synth14 suite and draw runs (devkit-free).
+
+te-planner simulate --suite synth14 --challenge all --planner te_planner --scenarios-per-type 1 --seed 0 --out DIR
+te-planner render --type waiting_for_pedestrian_to_cross --seed 0 --out DIR [--gif]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import List, Optional
+
+from nuplan_te_planner.runner.planners import PLANNERS
+from nuplan_te_planner.runner.simulation import CHALLENGES
+
+
+def _thresholds(text: str):
+    if text.lower() in ("none", "off"):
+        return None
+    return tuple(float(v) for v in text.split(","))
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from nuplan_te_planner.runner.suite import PlannerSpec, run_suite, runtime_rows, write_results
+
+    challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
+    spec = PlannerSpec(args.planner, args.checkpoint, args.thresholds)
+    results = run_suite(
+        spec, challenges, args.scenarios_per_type, args.seed, args.types, args.workers, progress=not args.quiet
+    )
+    table = write_results(results, args.out)
+    print(f"\n{args.planner} on {args.suite} ({args.scenarios_per_type} per type, seed {args.seed}); scores x100\n")
+    print(table)
+    for row in runtime_rows(results):
+        print(
+            f"\n{row['challenge']}: {row['planner_calls']} planner calls, median {row['median_ms']} ms, "
+            f"p90 {row['p90_ms']} ms, failures {row['planner_failures']}",
+            end="",
+        )
+    print(f"\n\nwritten to {args.out}/ (leaderboard.csv, leaderboard.md, metrics_<challenge>.csv, runtime.csv)")
+    return 0
+
+
+def _render(args: argparse.Namespace) -> int:
+    from nuplan_te_planner.planner import PlannerConfig
+    from nuplan_te_planner.runner.planners import TEPlannerAdapter
+    from nuplan_te_planner.scenarios.families import generate
+    from nuplan_te_planner.viz.bev import record_run, render
+
+    planner = TEPlannerAdapter.build(args.checkpoint, PlannerConfig(thresholds=args.thresholds))
+    recorded = record_run(generate(args.type, args.seed), planner, args.challenge)
+    for path in render(recorded, args.out, every_s=args.every, gif=args.gif):
+        print(path)
+    return 0
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="te-planner", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="log warnings of every planner step")
+    sub = parser.add_subparsers(dest="command", required=True)
+    sim = sub.add_parser("simulate", help="run a planner on the suite and print nuPlan-style results")
+    sim.add_argument("--suite", default="synth14", choices=["synth14"])
+    sim.add_argument("--challenge", default="all", choices=["all", *CHALLENGES])
+    sim.add_argument("--planner", default="te_planner", choices=PLANNERS)
+    sim.add_argument("--scenarios-per-type", type=int, default=1)
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--types", nargs="+", default=None, help="scenario types (default: all 14)")
+    sim.add_argument("--workers", type=int, default=2)
+    sim.add_argument("--checkpoint", default=None, help="GameFormer-Planner state dict (default: random weights)")
+    sim.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0), help="TE gate, e.g. 30,28 or none")
+    sim.add_argument("--out", default="results/synth14")
+    sim.add_argument("--quiet", action="store_true")
+    sim.set_defaults(func=_simulate)
+    ren = sub.add_parser("render", help="draw a TE-planner run: bird's-eye frames, TE per game level, optional GIF")
+    ren.add_argument("--type", required=True)
+    ren.add_argument("--seed", type=int, default=0)
+    ren.add_argument("--challenge", default="closed_loop_nonreactive_agents", choices=list(CHALLENGES[1:]))
+    ren.add_argument("--checkpoint", default=None)
+    ren.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0))
+    ren.add_argument("--every", type=float, default=3.0, help="seconds between frames")
+    ren.add_argument("--gif", action="store_true")
+    ren.add_argument("--out", default="results/render")
+    ren.set_defaults(func=_render)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

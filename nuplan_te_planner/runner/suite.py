@@ -1,0 +1,183 @@
+"""Run a planner over a scenario suite in several challenges, in parallel, and write nuPlan-style results.
+
+Outputs under ``out``: ``leaderboard.csv`` / ``leaderboard.md`` (OLS, NR-CLS, R-CLS per scenario type and overall, x100
+as in the paper's tables), ``metrics_<challenge>.csv`` (one row per scenario: every metric and the score) and
+``runtime.csv`` (planner step time statistics per challenge).
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import os
+import statistics
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+
+from tqdm import tqdm
+
+from nuplan_te_planner.runner.metrics import ScenarioResult, aggregate, evaluate
+from nuplan_te_planner.runner.planners import PLANNERS, ExpertReplay, IDMFollower, RunnerPlanner, TEPlannerAdapter
+from nuplan_te_planner.runner.simulation import CHALLENGES, run
+from nuplan_te_planner.scenarios.families import FAMILIES, generate
+
+logger = logging.getLogger(__name__)
+
+CHALLENGE_COLUMNS = {
+    "open_loop_boxes": "OLS",
+    "closed_loop_nonreactive_agents": "NR-CLS",
+    "closed_loop_reactive_agents": "R-CLS",
+}
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """How a worker builds its planner (picklable)."""
+
+    name: str
+    checkpoint: Optional[str] = None
+    thresholds: Optional[Tuple[float, ...]] = (30.0, 28.0)
+
+    def build(self) -> RunnerPlanner:
+        if self.name == "expert_replay":
+            return ExpertReplay()
+        if self.name == "idm_follower":
+            return IDMFollower()
+        if self.name == "te_planner":
+            from nuplan_te_planner.planner import PlannerConfig
+
+            return TEPlannerAdapter.build(self.checkpoint, PlannerConfig(thresholds=self.thresholds))
+        raise ValueError(f"unknown planner {self.name!r}; known: {PLANNERS}")
+
+
+_WORKER_PLANNER: Optional[RunnerPlanner] = None
+
+
+def _init_worker(spec: PlannerSpec, threads: int) -> None:
+    global _WORKER_PLANNER
+    import torch
+
+    torch.set_num_threads(threads)
+    logging.getLogger("nuplan_te_planner").setLevel(logging.ERROR)
+    _WORKER_PLANNER = spec.build()
+
+
+def _task(job: Tuple[str, int, str]) -> ScenarioResult:
+    scenario_type, seed, challenge = job
+    return evaluate(run(generate(scenario_type, seed), _WORKER_PLANNER, challenge))
+
+
+def run_suite(
+    spec: PlannerSpec,
+    challenges: Sequence[str] = CHALLENGES,
+    scenarios_per_type: int = 1,
+    seed: int = 0,
+    types: Optional[Iterable[str]] = None,
+    workers: int = 2,
+    progress: bool = True,
+) -> List[ScenarioResult]:
+    """Every (scenario, challenge) pair; ``workers`` processes (1 runs in this process)."""
+    names = sorted(FAMILIES) if types is None else list(types)
+    unknown = set(names) - set(FAMILIES)
+    if unknown:
+        raise KeyError(f"unknown scenario types {sorted(unknown)}; known: {sorted(FAMILIES)}")
+    for challenge in challenges:
+        if challenge not in CHALLENGES:
+            raise ValueError(f"unknown challenge {challenge!r}; known: {CHALLENGES}")
+    jobs = [
+        (name, seed + k, challenge) for challenge in challenges for name in names for k in range(scenarios_per_type)
+    ]
+    bar = tqdm(total=len(jobs), desc=f"{spec.name}", unit="run", disable=not progress)
+    results: List[ScenarioResult] = []
+    threads = max(1, (os.cpu_count() or 1) // max(workers, 1))
+    if workers <= 1:
+        _init_worker(spec, threads)
+        for job in jobs:
+            results.append(_task(job))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(spec, threads)) as pool:
+            for result in pool.map(_task, jobs):
+                results.append(result)
+                bar.update()
+    bar.close()
+    return results
+
+
+def leaderboard(results: Sequence[ScenarioResult]) -> Tuple[List[str], List[List[str]]]:
+    """Rows: every scenario type and ``all``; columns: the challenges' scores x100 (nuPlan's aggregation)."""
+    challenges = [c for c in CHALLENGES if any(r.challenge == c for r in results)]
+    tables = {c: aggregate([r for r in results if r.challenge == c]) for c in challenges}
+    types = sorted({r.scenario_type for r in results})
+    header = ["scenario type", "scenarios"] + [CHALLENGE_COLUMNS[c] for c in challenges]
+    rows = []
+    for name in types + ["final_score"]:
+        counts = {tables[c][name][1] for c in challenges if name in tables[c]}
+        cells = [f"{100 * tables[c][name][0]:.2f}" if name in tables[c] else "-" for c in challenges]
+        rows.append(["all" if name == "final_score" else name, str(max(counts) if counts else 0)] + cells)
+    return header, rows
+
+
+def markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(["---"] + ["---:"] * (len(header) - 1)) + " |"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def runtime_rows(results: Sequence[ScenarioResult]) -> List[Dict[str, object]]:
+    rows = []
+    for challenge in CHALLENGES:
+        samples = [t * 1000 for r in results if r.challenge == challenge for t in r.runtime_s]
+        if not samples:
+            continue
+        ordered = sorted(samples)
+        rows.append(
+            {
+                "challenge": challenge,
+                "planner_calls": len(samples),
+                "mean_ms": round(statistics.fmean(samples), 2),
+                "median_ms": round(statistics.median(samples), 2),
+                "p90_ms": round(ordered[int(0.9 * (len(ordered) - 1))], 2),
+                "max_ms": round(ordered[-1], 2),
+                "planner_failures": sum(r.planner_failures for r in results if r.challenge == challenge),
+            }
+        )
+    return rows
+
+
+def write_results(results: Sequence[ScenarioResult], out: str) -> str:
+    """Write the leaderboard, per-scenario metrics and runtime statistics; returns the leaderboard as Markdown."""
+    os.makedirs(out, exist_ok=True)
+    header, rows = leaderboard(results)
+    with open(os.path.join(out, "leaderboard.csv"), "w", newline="") as f:
+        csv.writer(f).writerows([header, *rows])
+    table = markdown(header, rows)
+    with open(os.path.join(out, "leaderboard.md"), "w") as f:
+        f.write(table + "\n")
+    for challenge in CHALLENGES:
+        subset = [r for r in results if r.challenge == challenge]
+        if not subset:
+            continue
+        metric_names = list(subset[0].metrics)
+        with open(os.path.join(out, f"metrics_{challenge}.csv"), "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["scenario", "scenario_type", "planner", *metric_names, "score", "planner_failures"])
+            for r in subset:
+                writer.writerow(
+                    [
+                        r.token,
+                        r.scenario_type,
+                        r.planner,
+                        *(round(r.metrics[m], 6) for m in metric_names),
+                        round(r.score, 6),
+                        r.planner_failures,
+                    ]
+                )
+    runtime = runtime_rows(results)
+    if runtime:
+        with open(os.path.join(out, "runtime.csv"), "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(runtime[0]))
+            writer.writeheader()
+            writer.writerows(runtime)
+    return table

@@ -1,0 +1,1 @@
+"""Pictures of runs (matplotlib; nothing imports this package)."""

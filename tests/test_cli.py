@@ -1,0 +1,65 @@
+"""The command line: simulate writes nuPlan-style results; render draws a run."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from nuplan_te_planner.cli import main
+
+
+def test_simulate_writes_the_leaderboard_and_metric_files(tmp_path, capsys):
+    out = tmp_path / "res"
+    code = main(
+        [
+            "simulate",
+            "--planner",
+            "expert_replay",
+            "--types",
+            "stopping_with_lead",
+            "changing_lane",
+            "--workers",
+            "1",
+            "--quiet",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "| all | 2 |" in printed and "OLS" in printed and "R-CLS" in printed
+    rows = list(csv.reader(open(out / "leaderboard.csv")))
+    assert rows[0] == ["scenario type", "scenarios", "OLS", "NR-CLS", "R-CLS"]
+    assert [r[0] for r in rows[1:]] == ["changing_lane", "stopping_with_lead", "all"]
+    assert all(float(v) > 90.0 for r in rows[1:] for v in r[2:])
+    metrics = list(csv.DictReader(open(out / "metrics_closed_loop_nonreactive_agents.csv")))
+    assert len(metrics) == 2 and "no_ego_at_fault_collisions" in metrics[0]
+    assert (out / "runtime.csv").is_file() and (out / "leaderboard.md").is_file()
+
+
+def test_unknown_type_is_a_clear_error(tmp_path):
+    with pytest.raises(KeyError, match="unknown scenario types"):
+        main(
+            [
+                "simulate",
+                "--planner",
+                "expert_replay",
+                "--types",
+                "flying_car",
+                "--workers",
+                "1",
+                "--quiet",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+
+
+def test_render_draws_frames_and_the_te_plot(tmp_path):
+    pytest.importorskip("matplotlib", reason="pictures need matplotlib (pip install '.[viz]')")
+    code = main(["render", "--type", "low_magnitude_speed", "--seed", "1", "--every", "7.0", "--out", str(tmp_path)])
+    assert code == 0
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert "low_magnitude_speed_1_te_levels.png" in pngs and len(pngs) >= 3
+    assert all((tmp_path / p).stat().st_size > 10_000 for p in pngs)
