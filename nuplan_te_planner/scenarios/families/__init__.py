@@ -1,46 +1,35 @@
-"""Synth14: one scenario family per Test14 scenario type. A family is a module with ``NAME`` and
-``generate(seed) -> Scenario``; adding one is a new module and one line in :data:`FAMILIES`."""
+"""Synth14: one scenario family per Test14 scenario type.
+
+A family is a module of this package with ``NAME`` (the scenario type) and ``generate(seed) -> Scenario``; adding one
+is a new module and one line in :data:`_MODULES`.
+"""
 
 from __future__ import annotations
 
-from typing import Callable, Dict, List
+import importlib
+from typing import Callable, Dict, Iterable, List, Optional
 
-from nuplan_te_planner.scenarios.families import (
-    behind_long_vehicle,
-    changing_lane,
-    following_lane_with_lead,
-    high_lateral_acceleration,
-    high_magnitude_speed,
-    low_magnitude_speed,
-    near_multiple_vehicles,
-    starting_left_turn,
-    starting_right_turn,
-    starting_straight_traffic_light_intersection_traversal,
-    stationary_in_traffic,
-    stopping_with_lead,
-    traversing_pickup_dropoff,
-    waiting_for_pedestrian_to_cross,
-)
 from nuplan_te_planner.scenarios.scenario import Scenario
 
+_MODULES = (
+    "behind_long_vehicle",
+    "changing_lane",
+    "following_lane_with_lead",
+    "high_lateral_acceleration",
+    "high_magnitude_speed",
+    "low_magnitude_speed",
+    "near_multiple_vehicles",
+    "starting_left_turn",
+    "starting_right_turn",
+    "starting_straight_traffic_light_intersection_traversal",
+    "stationary_in_traffic",
+    "stopping_with_lead",
+    "traversing_pickup_dropoff",
+    "waiting_for_pedestrian_to_cross",
+)
+
 FAMILIES: Dict[str, Callable[[int], Scenario]] = {
-    module.NAME: module.generate
-    for module in (
-        behind_long_vehicle,
-        changing_lane,
-        following_lane_with_lead,
-        high_lateral_acceleration,
-        high_magnitude_speed,
-        low_magnitude_speed,
-        near_multiple_vehicles,
-        starting_left_turn,
-        starting_right_turn,
-        starting_straight_traffic_light_intersection_traversal,
-        stationary_in_traffic,
-        stopping_with_lead,
-        traversing_pickup_dropoff,
-        waiting_for_pedestrian_to_cross,
-    )
+    module.NAME: module.generate for module in (importlib.import_module(f"{__name__}.{name}") for name in _MODULES)
 }
 
 
@@ -51,7 +40,7 @@ def generate(scenario_type: str, seed: int) -> Scenario:
     return FAMILIES[scenario_type](seed)
 
 
-def suite(scenarios_per_type: int, seed: int = 0, types: List[str] = None) -> List[Scenario]:
+def suite(scenarios_per_type: int, seed: int = 0, types: Optional[Iterable[str]] = None) -> List[Scenario]:
     """``scenarios_per_type`` scenarios of every family (seeds ``seed, seed + 1, ...``)."""
     names = sorted(FAMILIES) if types is None else list(types)
     return [generate(name, seed + k) for name in names for k in range(scenarios_per_type)]

@@ -4,6 +4,8 @@ from nuplan_te_planner.scenarios import geometry, layouts
 from nuplan_te_planner.scenarios.families.common import ego, rng_for, vehicle
 from nuplan_te_planner.scenarios.map import MapBuilder
 from nuplan_te_planner.scenarios.scenario import Scenario, build_scenario
+from nuplan_te_planner.scenarios.traffic import Actor
+from nuplan_te_planner.scene import AgentType
 
 NAME = "changing_lane"
 
@@ -19,7 +21,11 @@ def generate(seed: int) -> Scenario:
     path = geometry.blend(
         m.path(road.lane_path(0)), m.path(road.lane_path(1)), change_at, float(rng.uniform(30.0, 45.0))
     )
-    slow = vehicle(m, road.lane_path(0), change_at + float(rng.uniform(25.0, 40.0)), 4.0, 4.0)
+    slow_s = change_at + float(rng.uniform(25.0, 40.0))
+    if rng.random() < 0.5:  # a cyclist to pass
+        slow = Actor(AgentType.BICYCLE, m.path(road.lane_path(0)), 1.8, 0.7, slow_s, 4.5, 4.5)
+    else:
+        slow = vehicle(m, road.lane_path(0), slow_s, 4.0, 4.0)
     behind = vehicle(m, road.lane_path(1), float(rng.uniform(0.0, 5.0)), speed, speed)
     ahead_speed = limit * 0.95
     ahead = vehicle(m, road.lane_path(1), change_at + float(rng.uniform(35.0, 60.0)), ahead_speed, ahead_speed)

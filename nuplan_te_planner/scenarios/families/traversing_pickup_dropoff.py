@@ -29,6 +29,7 @@ def generate(seed: int) -> Scenario:
         x = start + 4.0 + k * float(rng.uniform(7.0, 9.0))
         if x < start + length - 3.0:
             actors.append(static_object(direction * x + right * 4.5, heading, 4.6, 1.9, AgentType.VEHICLE))
+    actors.append(static_object(direction * (start + length - 1.5) + right * 3.0))  # a cone at the bay's exit
     speed = float(rng.uniform(5.0, 7.0))
     pull_out = float(rng.uniform(4.0, 7.0))  # log time at which the kerbside car leaves
     kerb_s = start + length + float(rng.uniform(5.0, 15.0))
