@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import pathlib
+
 import numpy as np
 import pytest
 import shapely
+import yaml
 
 from nuplan_te_planner.control import PACIFICA
 from nuplan_te_planner.runner.metrics import evaluate
@@ -13,31 +16,19 @@ from nuplan_te_planner.runner.simulation import run
 from nuplan_te_planner.scenarios.families import FAMILIES, generate
 from nuplan_te_planner.scoring.geometry import box_corners, polygons_overlap
 
+SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared"
 TYPES = sorted(FAMILIES)
-TEST14 = {
-    "behind_long_vehicle",
-    "changing_lane",
-    "following_lane_with_lead",
-    "high_lateral_acceleration",
-    "high_magnitude_speed",
-    "low_magnitude_speed",
-    "near_multiple_vehicles",
-    "starting_left_turn",
-    "starting_right_turn",
-    "starting_straight_traffic_light_intersection_traversal",
-    "stationary_in_traffic",
-    "stopping_with_lead",
-    "traversing_pickup_dropoff",
-    "waiting_for_pedestrian_to_cross",
-}
 
 
 def test_one_family_per_test14_type():
-    assert set(FAMILIES) == TEST14
+    split = SHARED / "nuplan" / "splits" / "test14-random.yaml"
+    if not split.is_file():
+        pytest.skip(f"the Test14 split file is not at {split} (../shared is not beside this checkout)")
+    assert set(FAMILIES) == set(yaml.safe_load(split.read_text())["scenario_types"])
 
 
 @pytest.mark.parametrize("name", TYPES)
-@pytest.mark.parametrize("seed", [0, 3])
+@pytest.mark.parametrize("seed", [0, 3, 7, 11])
 def test_scenarios_are_valid(name, seed):
     scenario = generate(name, seed)
     lanes = scenario.map.lanes
@@ -85,7 +76,7 @@ def test_same_seed_same_scenario_other_seed_differs(name):
 
 @pytest.mark.parametrize("name", TYPES)
 def test_replayed_expert_scores_above_0_9_non_reactive(name):
-    for seed in (0, 1):
+    for seed in (0, 1, 2):
         result = evaluate(run(generate(name, seed), ExpertReplay(), "closed_loop_nonreactive_agents"))
         assert result.score > 0.9, (name, seed, result.metrics)
 
