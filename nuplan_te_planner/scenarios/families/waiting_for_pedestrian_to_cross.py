@@ -28,7 +28,7 @@ def generate(seed: int) -> Scenario:
     actors = []
     for k in range(int(rng.integers(1, 4))):
         from_left = bool(rng.random() < 0.5)
-        offset = direction * (cross_s + float(rng.uniform(-1.0, 1.0)))
+        offset = direction * (cross_s - 1.0 + k + float(rng.uniform(-0.2, 0.2)))  # 1 m apart along the crossing
         p_left, p_right = offset + left * 7.5, offset - left * 3.5
         start, end = (p_left, p_right) if from_left else (p_right, p_left)
         # they step out while the ego is still 4-6 s away, so that it can stop comfortably
