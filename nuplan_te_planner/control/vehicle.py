@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class VehicleParameters:
@@ -32,6 +34,13 @@ class VehicleParameters:
     def rear_axle_to_center_m(self) -> float:
         """Rear axle to the geometric centre of the box [m] (nuPlan: ``half_length - rear_length``)."""
         return self.length_m / 2.0 - self.rear_length_m
+
+    def center_pose(self, rear_axle_pose: np.ndarray) -> np.ndarray:
+        """Box-centre poses ``(..., 3)`` of rear-axle poses ``(..., 3)`` (same heading, global frame)."""
+        pose = np.asarray(rear_axle_pose, dtype=np.float64)
+        heading = pose[..., 2]
+        d = self.rear_axle_to_center_m
+        return np.stack([pose[..., 0] + d * np.cos(heading), pose[..., 1] + d * np.sin(heading), heading], axis=-1)
 
 
 PACIFICA = VehicleParameters()

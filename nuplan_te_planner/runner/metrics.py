@@ -123,13 +123,6 @@ def closed_loop_metrics(history: RunHistory, scorer_config: Optional[ScorerConfi
     }
 
 
-def _center(pose: np.ndarray) -> np.ndarray:
-    d = PACIFICA.rear_axle_to_center_m
-    return np.stack(
-        [pose[..., 0] + d * np.cos(pose[..., 2]), pose[..., 1] + d * np.sin(pose[..., 2]), pose[..., 2]], -1
-    )
-
-
 def open_loop_metrics(history: RunHistory, config: OpenLoopConfig = OpenLoopConfig()) -> Dict[str, float]:
     scenario = history.scenario
     horizon = max(config.horizons_s)
@@ -147,7 +140,7 @@ def open_loop_metrics(history: RunHistory, config: OpenLoopConfig = OpenLoopConf
         )
         index = np.minimum(step + 10 * np.arange(1, horizon + 1), len(scenario.ego.pose) - 1)
         expert = scenario.ego.pose[index]
-        p, x = _center(planned), _center(expert)
+        p, x = PACIFICA.center_pose(planned), PACIFICA.center_pose(expert)
         errors.append(np.hypot(p[:, 0] - x[:, 0], p[:, 1] - x[:, 1]))
         heading_errors.append(np.abs(np.angle(np.exp(1j * (p[:, 2] - x[:, 2])))))
     errors, heading_errors = np.array(errors), np.array(heading_errors)  # (frames, horizon)

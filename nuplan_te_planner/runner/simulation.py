@@ -171,7 +171,7 @@ def _closed_loop(scenario: Scenario, planner: RunnerPlanner, reactive: bool) -> 
             (scenario.ego_actor, *scenario.agent_actors), DT_S, scenario.lights, external_index=0
         )
         for k in range(s):  # replay the past with the expert as the external actor
-            traffic.step(_center(log.pose[k]), float(log.velocity_body[k, 0]))
+            traffic.step(PACIFICA.center_pose(log.pose[k]), float(log.velocity_body[k, 0]))
         agent_pose[s] = traffic.pose[1:]
         agent_speed[s] = traffic.v[1:]
     state = _expert_state(scenario, s)
@@ -208,7 +208,7 @@ def _closed_loop(scenario: Scenario, planner: RunnerPlanner, reactive: bool) -> 
             pose[nxt].copy(), float(speed[nxt]), float(accel[nxt]), float(steer[nxt]), float(yaw_rate[nxt])
         )
         if traffic is not None:
-            traffic.step(_center(pose[step]), float(speed[step]))
+            traffic.step(PACIFICA.center_pose(pose[step]), float(speed[step]))
             agent_pose[nxt] = traffic.pose[1:]
             agent_speed[nxt] = traffic.v[1:]
     ego = Rollout(
@@ -232,12 +232,6 @@ def _closed_loop(scenario: Scenario, planner: RunnerPlanner, reactive: bool) -> 
         runtime_s,
         failures,
     )
-
-
-def _center(rear_axle_pose: np.ndarray) -> np.ndarray:
-    h = rear_axle_pose[2]
-    d = PACIFICA.rear_axle_to_center_m
-    return np.array([rear_axle_pose[0] + d * np.cos(h), rear_axle_pose[1] + d * np.sin(h), h])
 
 
 def _agents_window(agents: AgentsHistory, pose: np.ndarray, speed: np.ndarray, lo: int, step: int) -> AgentsHistory:

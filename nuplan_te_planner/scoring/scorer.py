@@ -160,7 +160,7 @@ class CandidateScorer:
             raise ValueError(f"forecasts cover {forecasts.num_steps} steps, the rollout {steps}")
         pose = rollout.pose
         heading = pose[..., 2]
-        center = pose[..., :2] + self.vehicle.rear_axle_to_center_m * np.stack([np.cos(heading), np.sin(heading)], -1)
+        center = self.vehicle.center_pose(pose)[..., :2]
         corners = box_corners(center, heading, self.vehicle.length_m, self.vehicle.width_m)  # (C, T+1, 4, 2)
         c = pose.shape[0]
 
@@ -203,9 +203,7 @@ class CandidateScorer:
 
     def progress_m(self, pose: np.ndarray, scoring_map: ScoringMap) -> np.ndarray:
         """Progress [m] along the route path of rear-axle pose sequences ``(C, T, 3)`` (their box centres)."""
-        heading = pose[..., 2]
-        center = pose[..., :2] + self.vehicle.rear_axle_to_center_m * np.stack([np.cos(heading), np.sin(heading)], -1)
-        return self._progress(center, heading, scoring_map)
+        return self._progress(self.vehicle.center_pose(pose)[..., :2], pose[..., 2], scoring_map)
 
     # ------------------------------------------------------------------------------------------------ areas
     def _ego_areas(self, center, corners, heading, scoring_map: ScoringMap) -> Dict[str, np.ndarray]:

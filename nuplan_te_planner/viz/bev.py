@@ -110,7 +110,7 @@ def draw_frame(recorded: RecordedRun, index: int, path: str, radius_m: float = 3
     if 0 <= report.chosen < len(report.candidate_poses):
         chosen = report.candidate_poses[report.chosen]
         ax.plot(chosen[:, 0], chosen[:, 1], color="#d62728", lw=2.0, zorder=5)
-    center = ego[:2] + PACIFICA.rear_axle_to_center_m * np.array([np.cos(ego[2]), np.sin(ego[2])])
+    center = PACIFICA.center_pose(ego)[:2]
     ax.add_patch(
         Polygon(
             box_corners(center, ego[2], PACIFICA.length_m, PACIFICA.width_m),
