@@ -84,7 +84,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     ren.set_defaults(func=_render)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
-    return args.func(args)
+    try:
+        return args.func(args)
+    except (FileNotFoundError, KeyError, ValueError) as error:  # a caller's mistake: say what, without a traceback
+        message = error.args[0] if isinstance(error, KeyError) and error.args else error
+        print(f"te-planner: error: {message}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -38,22 +38,39 @@ def test_simulate_writes_the_leaderboard_and_metric_files(tmp_path, capsys):
     assert (out / "runtime.csv").is_file() and (out / "leaderboard.md").is_file()
 
 
-def test_unknown_type_is_a_clear_error(tmp_path):
-    with pytest.raises(KeyError, match="unknown scenario types"):
-        main(
-            [
-                "simulate",
-                "--planner",
-                "expert_replay",
-                "--types",
-                "flying_car",
-                "--workers",
-                "1",
-                "--quiet",
-                "--out",
-                str(tmp_path),
-            ]
-        )
+def test_caller_mistakes_are_clear_errors(tmp_path, capsys):
+    code = main(
+        [
+            "simulate",
+            "--planner",
+            "expert_replay",
+            "--types",
+            "flying_car",
+            "--workers",
+            "1",
+            "--quiet",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert code == 2 and "unknown scenario types ['flying_car']" in capsys.readouterr().err
+    code = main(
+        [
+            "simulate",
+            "--planner",
+            "te_planner",
+            "--checkpoint",
+            str(tmp_path / "missing.pth"),
+            "--types",
+            "stopping_with_lead",
+            "--workers",
+            "1",
+            "--quiet",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert code == 2 and "does not exist" in capsys.readouterr().err
 
 
 def test_render_draws_frames_and_the_te_plot(tmp_path):

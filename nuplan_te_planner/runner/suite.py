@@ -78,6 +78,10 @@ def run_suite(
     progress: bool = True,
 ) -> List[ScenarioResult]:
     """Every (scenario, challenge) pair; ``workers`` processes (1 runs in this process)."""
+    if spec.name not in PLANNERS:
+        raise ValueError(f"unknown planner {spec.name!r}; known: {PLANNERS}")
+    if spec.checkpoint and not os.path.isfile(spec.checkpoint):  # fail here, not in every worker
+        raise FileNotFoundError(f"checkpoint {spec.checkpoint!r} does not exist (see checkpoints/README.md)")
     names = sorted(FAMILIES) if types is None else list(types)
     unknown = set(names) - set(FAMILIES)
     if unknown:
