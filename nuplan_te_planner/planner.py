@@ -22,10 +22,9 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -460,8 +459,3 @@ class TEPlanner:
         return PlannedTrajectory(
             times, pose, speed, accel, np.concatenate([np.diff(np.unwrap(pose[:, 2])) / np.diff(t), [0.0]])
         )
-
-
-def load_planner(checkpoint_path: Union[str, os.PathLike], config: PlannerConfig = PlannerConfig()) -> TEPlanner:
-    """A :class:`TEPlanner` from a GameFormer-Planner checkpoint (architecture read from the state dict)."""
-    return TEPlanner(checkpoint_path=str(checkpoint_path), config=config)

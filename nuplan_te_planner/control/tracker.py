@@ -102,10 +102,6 @@ class Rollout:
     yaw_rate_rps: np.ndarray
     yaw_acceleration_rps2: np.ndarray
 
-    @property
-    def num_candidates(self) -> int:
-        return self.pose.shape[0]
-
 
 def _principal_value(angle: np.ndarray) -> np.ndarray:
     """Angles to [-pi, pi), as nuPlan's ``principal_value`` / ``angle_diff``."""

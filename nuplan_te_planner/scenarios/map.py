@@ -178,10 +178,6 @@ class MapBuilder:
                 raise KeyError(f"unknown lane {lane_id!r}")
         self._successors[from_id].append(to_id)
 
-    def chain(self, *lane_ids: str) -> None:
-        for a, b in zip(lane_ids[:-1], lane_ids[1:]):
-            self.connect(a, b)
-
     def traffic_light(self, connector_id: str) -> None:
         self._lights.append(connector_id)
 

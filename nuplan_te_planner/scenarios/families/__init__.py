@@ -7,7 +7,7 @@ is a new module and one line in :data:`_MODULES`.
 from __future__ import annotations
 
 import importlib
-from typing import Callable, Dict, Iterable, List, Optional
+from typing import Callable, Dict
 
 from nuplan_te_planner.scenarios.scenario import Scenario
 
@@ -38,9 +38,3 @@ def generate(scenario_type: str, seed: int) -> Scenario:
     if scenario_type not in FAMILIES:
         raise KeyError(f"unknown scenario type {scenario_type!r}; known: {sorted(FAMILIES)}")
     return FAMILIES[scenario_type](seed)
-
-
-def suite(scenarios_per_type: int, seed: int = 0, types: Optional[Iterable[str]] = None) -> List[Scenario]:
-    """``scenarios_per_type`` scenarios of every family (seeds ``seed, seed + 1, ...``)."""
-    names = sorted(FAMILIES) if types is None else list(types)
-    return [generate(name, seed + k) for name in names for k in range(scenarios_per_type)]
