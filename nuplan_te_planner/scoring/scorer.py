@@ -34,6 +34,7 @@ violation) with agent ``a``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Dict, Optional, Tuple
 
 import numpy as np
@@ -127,11 +128,21 @@ class CandidateScores:
         return out
 
 
-def _savgol(values: np.ndarray, window: int, order: int, deriv: int = 0, delta: float = 1.0) -> np.ndarray:
-    window = min(window, values.shape[-1])
+@lru_cache(maxsize=64)
+def _savgol_operator(n: int, window: int, order: int, deriv: int, delta: float) -> np.ndarray:
+    """The ``(n, n)`` matrix of scipy's ``savgol_filter`` (mode ``interp``) on length-``n`` signals: the filter is
+    linear, so filtering the identity once gives it, and every later call is one matrix product."""
+    window = min(window, n)
     if window <= order:
-        return np.zeros_like(values) if deriv else values
-    return savgol_filter(values, window_length=window, polyorder=order, deriv=deriv, delta=delta, axis=-1)
+        return np.zeros((n, n)) if deriv else np.eye(n)
+    operator = savgol_filter(np.eye(n), window_length=window, polyorder=order, deriv=deriv, delta=delta, axis=0)
+    operator.setflags(write=False)
+    return operator
+
+
+def _savgol(values: np.ndarray, window: int, order: int, deriv: int = 0, delta: float = 1.0) -> np.ndarray:
+    """``savgol_filter(values, window, order, deriv, delta, axis=-1)`` with nuPlan's shortening of the window."""
+    return values @ _savgol_operator(values.shape[-1], window, order, deriv, float(delta)).T
 
 
 class CandidateScorer:
