@@ -2,6 +2,8 @@
 
 te-planner simulate --suite synth14 --challenge all --planner te_planner --scenarios-per-type 1 --seed 0 --out DIR
 te-planner render --type waiting_for_pedestrian_to_cross --seed 0 --out DIR [--gif]
+te-planner nuplan --challenge all --planner te_gameformer --out DIR [HYDRA_OVERRIDE ...]   (needs nuplan-devkit)
+te-planner crosscheck DIR [--planner NAME]   (our metrics on nuPlan's own simulation logs, next to nuPlan's scores)
 """
 
 from __future__ import annotations
@@ -55,6 +57,52 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _nuplan(args: argparse.Namespace) -> int:
+    """nuPlan's run_simulation with this package's configs, one call per challenge (outputs under <out>/<challenge>:
+    nuPlan's aggregator only scores metric files whose path names the challenge)."""
+    import os
+    import shlex
+    import subprocess
+
+    from nuplan_te_planner.devkit.simulation import simulation_command
+
+    challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
+    env = dict(os.environ)
+    if args.scenario_builder == "synth14":
+        env["NUPLAN_SIMULATION_ALLOW_ANY_BUILDER"] = "1"  # nuPlan refuses other builders without it
+    status = 0
+    for challenge in challenges:
+        command = simulation_command(
+            challenge,
+            planner=args.planner,
+            output_dir=os.path.abspath(os.path.join(args.out, challenge)),
+            scenario_builder=args.scenario_builder,
+            scenario_filter=args.scenario_filter,
+            overrides=args.overrides,
+        )
+        print(" ".join(shlex.quote(part) for part in command), flush=True)
+        if not args.dry_run:
+            status = subprocess.run(command, env=env).returncode or status
+    return status
+
+
+def _crosscheck(args: argparse.Namespace) -> int:
+    from nuplan_te_planner.devkit.crosscheck import crosscheck
+
+    rows = crosscheck(args.run_dir, args.planner)
+    print("| challenge | planner | scenario | ours x100 | nuPlan x100 | metrics that differ (ours vs nuPlan) |")
+    print("| --- | --- | --- | ---: | ---: | --- |")
+    for row in rows:
+        differing = ", ".join(f"{k} {v}" for k, v in row.differing.items()) or "none"
+        print(
+            f"| {row.challenge} | {row.planner} | {row.scenario} | {100 * row.ours:.2f} | {100 * row.nuplan:.2f} "
+            f"| {differing} |"
+        )
+    worst = max((abs(r.ours - r.nuplan) for r in rows), default=0.0)
+    print(f"\n{len(rows)} scenarios; largest score difference {100 * worst:.3f} (x100)")
+    return 0
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="te-planner", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log warnings of every planner step")
@@ -82,11 +130,29 @@ def main(argv: Optional[List[str]] = None) -> int:
     ren.add_argument("--gif", action="store_true")
     ren.add_argument("--out", default="results/render")
     ren.set_defaults(func=_render)
+    nup = sub.add_parser("nuplan", help="nuPlan's run_simulation with planner=te_gameformer (needs nuplan-devkit)")
+    nup.add_argument("--challenge", default="all", choices=["all", *CHALLENGES])
+    nup.add_argument("--planner", default="te_gameformer", help="a config/planner preset, or [a,b] for several")
+    nup.add_argument("--scenario-builder", default="synth14", help="synth14, or nuPlan's (e.g. nuplan) for real data")
+    nup.add_argument("--scenario-filter", default="synth14")
+    nup.add_argument("--out", default="results/nuplan")
+    nup.add_argument("--dry-run", action="store_true", help="print the command lines only")
+    nup.add_argument("overrides", nargs="*", help="further Hydra overrides, e.g. worker=sequential")
+    nup.set_defaults(func=_nuplan)
+    chk = sub.add_parser("crosscheck", help="our metrics on a Synth14 run_simulation output, next to nuPlan's scores")
+    chk.add_argument("run_dir", help="a run_simulation output_dir (one challenge)")
+    chk.add_argument("--planner", default=None, help="only this planner's logs")
+    chk.set_defaults(func=_crosscheck)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
     try:
         return args.func(args)
-    except (FileNotFoundError, KeyError, ValueError) as error:  # a caller's mistake: say what, without a traceback
+    except (
+        FileNotFoundError,
+        ImportError,
+        KeyError,
+        ValueError,
+    ) as error:  # a caller's mistake: say what, without a traceback
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"te-planner: error: {message}", file=sys.stderr)
         return 2

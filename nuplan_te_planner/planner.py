@@ -452,10 +452,27 @@ class TEPlanner:
                 xy[0] = anchor[:2]
                 pose = np.concatenate([xy, headings_from_positions(xy, anchor[2], min_step_m=0.02)[:, None]], -1)
         if pose is None:
-            direction = np.array([math.cos(anchor[2]), math.sin(anchor[2])])
-            xy = anchor[None, :2] + distance[:, None] * direction[None]
-            pose = np.concatenate([xy, np.full((len(t), 1), anchor[2])], -1)
+            return straight_stop(anchor, speed0, times, decel)
         accel = np.where(t < stop_time, -decel, 0.0) if speed0 > 0 else np.zeros_like(t)
         return PlannedTrajectory(
             times, pose, speed, accel, np.concatenate([np.diff(np.unwrap(pose[:, 2])) / np.diff(t), [0.0]])
         )
+
+
+def straight_stop(
+    pose: np.ndarray, speed_mps: float, time_s: np.ndarray, deceleration_mps2: float
+) -> PlannedTrajectory:
+    """Brake at ``deceleration_mps2`` to a standstill straight ahead of ``pose`` (rear axle x, y, heading, global
+    frame), on the absolute time axis ``time_s`` (``time_s[0]`` = now). The last-resort trajectory: it needs no map.
+    """
+    t = np.asarray(time_s, dtype=np.float64) - time_s[0]
+    speed0 = max(float(speed_mps), 0.0)
+    stop_time = speed0 / deceleration_mps2
+    tt = np.minimum(t, stop_time)
+    distance = speed0 * tt - 0.5 * deceleration_mps2 * tt**2
+    direction = np.array([math.cos(pose[2]), math.sin(pose[2])])
+    xy = np.asarray(pose[:2], dtype=np.float64)[None] + distance[:, None] * direction[None]
+    poses = np.concatenate([xy, np.full((len(t), 1), float(pose[2]))], -1)
+    speed = np.maximum(speed0 - deceleration_mps2 * t, 0.0)
+    accel = np.where(t < stop_time, -deceleration_mps2, 0.0) if speed0 > 0 else np.zeros_like(t)
+    return PlannedTrajectory(np.asarray(time_s, dtype=np.float64), poses, speed, accel, np.zeros_like(t))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 
 import pytest
 
@@ -80,3 +81,20 @@ def test_render_draws_frames_and_the_te_plot(tmp_path):
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert "low_magnitude_speed_1_te_levels.png" in pngs and len(pngs) >= 3
     assert all((tmp_path / p).stat().st_size > 10_000 for p in pngs)
+
+
+def test_nuplan_prints_run_simulation_commands_or_says_the_devkit_is_missing(capsys):
+    status = main(["nuplan", "--challenge", "all", "--dry-run", "worker=sequential"])
+    captured = capsys.readouterr()
+    if importlib.util.find_spec("nuplan") is None:
+        assert status == 2 and "nuplan-devkit is not installed" in captured.err
+        return
+    assert status == 0
+    lines = captured.out.strip().splitlines()
+    assert len(lines) == 3
+    for line, challenge in zip(
+        lines, ("open_loop_boxes", "closed_loop_nonreactive_agents", "closed_loop_reactive_agents")
+    ):
+        assert f"+simulation={challenge}" in line and "planner=te_gameformer" in line
+        assert "scenario_builder=synth14" in line and line.endswith("worker=sequential")
+        assert f"/{challenge}" in line  # nuPlan's aggregator needs the challenge in the output path

@@ -28,6 +28,7 @@ from functools import lru_cache
 from typing import Tuple
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from nuplan_te_planner.control.vehicle import PACIFICA, VehicleParameters
 
@@ -168,12 +169,24 @@ def fit_velocity_curvature_profiles(
     weighted_y = velocity * heading_change
     suffix_y = np.cumsum(weighted_y[:, ::-1], axis=1)[:, ::-1]
     rhs = np.concatenate([dt * suffix_y[:, :1], (dt**2) * suffix_y[:, 1:]], axis=1)
-    curvature_solution = np.linalg.solve(normal, rhs[..., None])[..., 0]
+    with _single_threaded_blas():
+        curvature_solution = np.linalg.solve(normal, rhs[..., None])[..., 0]
     curvature_rate = curvature_solution[:, 1:]
     curvature = curvature_solution[:, :1] + np.concatenate(
         [np.zeros((len(pose), 1)), np.cumsum(curvature_rate * dt, axis=1)], axis=1
     )
     return velocity, acceleration, curvature, curvature_rate
+
+
+@lru_cache(maxsize=1)
+def _blas_controller() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
+def _single_threaded_blas():
+    """A context with one BLAS thread. The batched LU solves of the curvature fit (22 systems of 80) take 2 ms on one
+    thread but 100-130 ms with two under numpy 1.23's OpenBLAS (what nuPlan users run; numpy 2 is unaffected)."""
+    return _blas_controller().limit(limits=1, user_api="blas")
 
 
 @lru_cache(maxsize=8)

@@ -1,0 +1,19 @@
+# TE planner preset: Test14-random (the paper's thresholds for all three challenges).
+# thresholds = [T^0, T^1]: before game level k an agent whose Trajectory Entropy at level k-1 is below T^(k-1) is frozen.
+# Any field can be overridden on the command line, e.g. planner.te_gameformer.thresholds=[35,30].
+te_gameformer:
+  _target_: nuplan_te_planner.devkit.planner.TEGameFormerPlanner
+  _convert_: 'all'
+  # A GameFormer-Planner state dict. Unset: random weights (logged as a warning), for smoke runs only.
+  checkpoint_path: ${oc.env:TE_GAMEFORMER_CHECKPOINT,null}
+  thresholds: [30.0, 28.0]
+  freeze_ego: false                   # the ego's modes are the candidates: keep decoding it (see README)
+  entropy_normalization: step         # step (paper, eq. 10) | displacement | final (section 4.4.2 ablation)
+  candidate_sources: [ego_modes, planner_plan, centerline]
+  forecast_mode: most_likely          # most_likely | weighted | constant_velocity
+  device: cpu                         # or cuda
+  torch_threads: null                 # intra-op threads; null keeps torch's default
+  query_radius_m: 60.0                # lanes and crosswalks (GameFormer-Planner's map query)
+  drivable_radius_m: 110.0            # drivable area and stop lines for the scorer
+  seed: 0                             # torch seed of the random weights when no checkpoint is set
+  planner_name: te_gameformer

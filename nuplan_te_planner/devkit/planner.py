@@ -1,0 +1,214 @@
+"""``TEGameFormerPlanner``: the TE planner as a nuPlan ``AbstractPlanner`` (``planner=te_gameformer``).
+
+Each ``compute_planner_trajectory`` call turns the ``PlannerInput`` into a :class:`~nuplan_te_planner.scene.Scene`
+(:class:`~.scene_builder.SceneBuilder`), runs :class:`~nuplan_te_planner.planner.TEPlanner` (features, gated
+GameFormer, scored candidates, safety fallbacks) and returns an ``InterpolatedTrajectory`` of rear-axle ``EgoState``s
+in the global frame that starts at the current time and lasts ``trajectory_horizon_s`` (8 s, nuPlan's rule).
+
+Failures never stop the simulation: a scene that cannot be built (odd map data, an observation of the wrong type)
+is logged with its traceback and answered with a straight stopping trajectory; the core planner already logs model
+failures and falls back to stopping. Only a non-finite ego state (which nuPlan never produces) raises.
+
+The model is loaded in :meth:`initialize`, not in the constructor, so that the planner object nuPlan's workers pickle
+stays small (GameFormer-Planner does the same).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import replace
+from typing import List, Optional, Sequence, Type
+
+import numpy as np
+
+from nuplan_te_planner.devkit import require_devkit
+
+require_devkit()
+
+import torch  # noqa: E402
+from nuplan.common.actor_state.ego_state import EgoState  # noqa: E402
+from nuplan.common.actor_state.state_representation import StateSE2, StateVector2D, TimePoint  # noqa: E402
+from nuplan.common.actor_state.vehicle_parameters import get_pacifica_parameters  # noqa: E402
+from nuplan.planning.simulation.observation.observation_type import DetectionsTracks, Observation  # noqa: E402
+from nuplan.planning.simulation.planner.abstract_planner import (  # noqa: E402
+    AbstractPlanner,
+    PlannerInitialization,
+    PlannerInput,
+)
+from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory  # noqa: E402
+from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory  # noqa: E402
+
+from nuplan_te_planner.control import VehicleParameters  # noqa: E402
+from nuplan_te_planner.devkit.scene_builder import SceneBuilder  # noqa: E402
+from nuplan_te_planner.model import GameFormer  # noqa: E402
+from nuplan_te_planner.planner import PlannedTrajectory, PlannerConfig, PlanReport, TEPlanner, straight_stop  # noqa: E402
+
+logger = logging.getLogger(__name__)
+
+
+def vehicle_from_devkit(parameters: object) -> VehicleParameters:
+    """nuPlan's ``VehicleParameters`` -> the core's."""
+    return VehicleParameters(
+        width_m=float(parameters.width),
+        front_length_m=float(parameters.front_length),
+        rear_length_m=float(parameters.rear_length),
+        wheel_base_m=float(parameters.wheel_base),
+        cog_position_from_rear_axle_m=float(parameters.cog_position_from_rear_axle),
+        height_m=float(parameters.height) if parameters.height is not None else VehicleParameters().height_m,
+    )
+
+
+def to_ego_states(trajectory: PlannedTrajectory, start: TimePoint, vehicle_parameters: object) -> List[EgoState]:
+    """Rear-axle ``EgoState``s of a planned trajectory; times are ``start`` + offsets (exact microseconds).
+
+    Steering is the kinematic-bicycle angle of the path curvature ``yaw_rate / speed`` (0 below 0.1 m/s).
+    """
+    offsets_us = np.round((trajectory.time_s - trajectory.time_s[0]) * 1e6).astype(np.int64)
+    speed = trajectory.speed_mps
+    curvature = np.where(np.abs(speed) > 0.1, trajectory.yaw_rate_rps / np.maximum(np.abs(speed), 0.1), 0.0)
+    steering = np.arctan(vehicle_parameters.wheel_base * curvature)
+    return [
+        EgoState.build_from_rear_axle(
+            rear_axle_pose=StateSE2(float(x), float(y), float(h)),
+            rear_axle_velocity_2d=StateVector2D(float(v), 0.0),
+            rear_axle_acceleration_2d=StateVector2D(float(a), 0.0),
+            tire_steering_angle=float(d),
+            time_point=TimePoint(int(start.time_us + dt)),
+            vehicle_parameters=vehicle_parameters,
+            angular_vel=float(w),
+        )
+        for (x, y, h), v, a, d, w, dt in zip(
+            trajectory.pose, speed, trajectory.acceleration_mps2, steering, trajectory.yaw_rate_rps, offsets_us
+        )
+    ]
+
+
+class TEGameFormerPlanner(AbstractPlanner):
+    """GameFormer + Trajectory Entropy gate + PDM-style scorer, for nuPlan's closed- and open-loop simulations.
+
+    :param checkpoint_path: a GameFormer-Planner state dict. None runs randomly initialised weights (logged as a
+        warning; for smoke runs on synthetic maps only, never for results).
+    :param thresholds: TE gate thresholds ``[T^0, T^1]`` (None: gate off). The paper's values: Test14-random
+        ``[30, 28]``; Test14-hard ``[30, 25]``, and ``[40, 30]`` for R-CLS.
+    :param freeze_ego: whether the gate may freeze the ego (default False: the ego's modes are the candidates).
+    :param entropy_normalization: ``step`` (the paper's eq. 10), ``displacement`` or ``final`` (its ablation).
+    :param candidate_sources: subset of ``ego_modes``, ``planner_plan``, ``centerline``.
+    :param forecast_mode: how the scorer turns the agents' modes into forecasts.
+    :param device: torch device; :param torch_threads: intra-op threads (None: torch's default).
+    :param query_radius_m: / :param drivable_radius_m: map query radii (see :class:`SceneBuilder`).
+    :param seed: torch seed for the random weights when ``checkpoint_path`` is None.
+    :param planner_name: the name nuPlan files results under.
+    :param config: a complete :class:`PlannerConfig` (Python use); the keyword settings above override its fields.
+    """
+
+    requires_scenario: bool = False
+
+    def __init__(
+        self,
+        checkpoint_path: Optional[str] = None,
+        thresholds: Optional[Sequence[float]] = (30.0, 28.0),
+        freeze_ego: bool = False,
+        entropy_normalization: str = "step",
+        candidate_sources: Sequence[str] = ("ego_modes", "planner_plan", "centerline"),
+        forecast_mode: str = "most_likely",
+        device: str = "cpu",
+        torch_threads: Optional[int] = None,
+        query_radius_m: float = 60.0,
+        drivable_radius_m: float = 110.0,
+        seed: int = 0,
+        planner_name: str = "te_gameformer",
+        config: Optional[PlannerConfig] = None,
+    ) -> None:
+        base = config or PlannerConfig()
+        self.config = replace(
+            base,
+            thresholds=None if thresholds is None else tuple(float(t) for t in thresholds),
+            freeze_ego=bool(freeze_ego),
+            entropy_normalization=str(entropy_normalization),
+            candidate_sources=tuple(candidate_sources),
+            forecast_mode=str(forecast_mode),
+            device=str(device),
+            vehicle=vehicle_from_devkit(get_pacifica_parameters()),
+        )
+        self.checkpoint_path = checkpoint_path
+        self.torch_threads = torch_threads
+        self.query_radius_m = float(query_radius_m)
+        self.drivable_radius_m = float(drivable_radius_m)
+        self.seed = int(seed)
+        self._name = str(planner_name)
+        self._planner: Optional[TEPlanner] = None
+        self._scenes: Optional[SceneBuilder] = None
+        self.last_report: Optional[PlanReport] = None
+
+    # ------------------------------------------------------------------------------------------ AbstractPlanner
+    def name(self) -> str:
+        return self._name
+
+    def observation_type(self) -> Type[Observation]:
+        return DetectionsTracks  # type: ignore[return-value]
+
+    def initialize(self, initialization: PlannerInitialization) -> None:
+        """Load the model (once per planner object) and set up the scene builder for this scenario's map and route."""
+        if self.torch_threads is not None:
+            torch.set_num_threads(int(self.torch_threads))
+        if self._planner is None:
+            self._planner = self._build_planner()
+        self._scenes = SceneBuilder(
+            initialization.map_api,
+            initialization.route_roadblock_ids,
+            query_radius_m=self.query_radius_m,
+            drivable_radius_m=self.drivable_radius_m,
+        )
+
+    def compute_planner_trajectory(self, current_input: PlannerInput) -> AbstractTrajectory:
+        if self._planner is None or self._scenes is None:
+            raise RuntimeError("TEGameFormerPlanner.initialize() must be called before compute_planner_trajectory()")
+        ego_state, _ = current_input.history.current_state
+        try:
+            scene = self._scenes.build(
+                current_input.history, current_input.traffic_light_data, current_input.iteration.index
+            )
+        except Exception:  # the simulation must go on: log with traceback, then stop safely
+            logger.exception(
+                "te_gameformer: could not build the scene at iteration %d; stopping", current_input.iteration.index
+            )
+            return self._stopping_trajectory(ego_state)
+        result = self._planner.plan(scene)
+        self.last_report = result.report
+        for reason in result.report.reasons:
+            logger.debug("te_gameformer iteration %d: %s", current_input.iteration.index, reason)
+        vehicle = ego_state.car_footprint.vehicle_parameters
+        return InterpolatedTrajectory(to_ego_states(result.trajectory, ego_state.time_point, vehicle))
+
+    # ------------------------------------------------------------------------------------------ helpers
+    def set_thresholds(self, thresholds: Optional[Sequence[float]]) -> None:
+        """Change the TE gate thresholds at run time (None: gate off)."""
+        self.config = replace(self.config, thresholds=None if thresholds is None else tuple(thresholds))
+        if self._planner is not None:
+            self._planner.set_thresholds(self.config.thresholds)
+
+    def _build_planner(self) -> TEPlanner:
+        if self.checkpoint_path:
+            return TEPlanner(checkpoint_path=self.checkpoint_path, config=self.config)
+        logger.warning(
+            "te_gameformer: no checkpoint_path given; GameFormer runs with RANDOM weights (seed %d). "
+            "Set planner.<name>.checkpoint_path to a GameFormer-Planner state dict for real results.",
+            self.seed,
+        )
+        torch.manual_seed(self.seed)
+        return TEPlanner(GameFormer().eval(), config=self.config)
+
+    def _stopping_trajectory(self, ego_state: EgoState) -> AbstractTrajectory:
+        rear = ego_state.rear_axle
+        pose = np.array([rear.x, rear.y, rear.heading], dtype=np.float64)
+        speed = float(ego_state.dynamic_car_state.rear_axle_velocity_2d.x)
+        if not (np.isfinite(pose).all() and math.isfinite(speed)):
+            raise ValueError(f"ego state is not finite: pose {pose}, speed {speed}")
+        cfg = self.config
+        steps = int(round(cfg.trajectory_horizon_s / cfg.dt_s))
+        now_s = ego_state.time_point.time_s
+        trajectory = straight_stop(pose, speed, now_s + np.arange(steps + 1) * cfg.dt_s, cfg.braking_deceleration_mps2)
+        return InterpolatedTrajectory(
+            to_ego_states(trajectory, ego_state.time_point, ego_state.car_footprint.vehicle_parameters)
+        )

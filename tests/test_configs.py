@@ -1,0 +1,70 @@
+"""The Hydra configs under config/ (devkit-free: the yaml itself; tests/test_devkit_adapter.py instantiates them)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from nuplan_te_planner.entropy import NORMALIZATIONS
+from nuplan_te_planner.planner import CANDIDATE_SOURCES
+from nuplan_te_planner.scenarios.families import FAMILIES
+from nuplan_te_planner.scoring import FORECAST_MODES
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
+#: The paper's thresholds per preset (Test14-random [30, 28]; Test14-hard [30, 25], [40, 30] for R-CLS).
+PRESET_THRESHOLDS = {
+    "te_gameformer": (30.0, 28.0),
+    "te_gameformer_test14_hard": (30.0, 25.0),
+    "te_gameformer_test14_hard_reactive": (40.0, 30.0),
+    "te_gameformer_ungated": None,
+}
+
+
+def _preset(name: str):
+    config = OmegaConf.load(CONFIG_DIR / "planner" / f"{name}.yaml")
+    assert list(config.keys()) == [name], "a nuPlan planner yaml holds one top-level key: the planner's name"
+    return config[name]
+
+
+def test_every_planner_yaml_is_a_known_preset():
+    assert sorted(p.stem for p in (CONFIG_DIR / "planner").glob("*.yaml")) == sorted(PRESET_THRESHOLDS)
+
+
+@pytest.mark.parametrize("name", sorted(PRESET_THRESHOLDS))
+def test_preset_thresholds_and_options(name):
+    preset = _preset(name)
+    assert preset._target_ == "nuplan_te_planner.devkit.planner.TEGameFormerPlanner"
+    thresholds = preset.thresholds
+    assert (None if thresholds is None else tuple(float(t) for t in thresholds)) == PRESET_THRESHOLDS[name]
+    assert preset.planner_name == name
+    assert preset.entropy_normalization in NORMALIZATIONS
+    assert preset.forecast_mode in FORECAST_MODES
+    assert set(preset.candidate_sources) <= set(CANDIDATE_SOURCES)
+    assert preset.freeze_ego is False
+
+
+def test_presets_differ_only_in_thresholds_and_name():
+    def options(name):
+        preset = OmegaConf.to_container(_preset(name), resolve=False)
+        return {k: v for k, v in preset.items() if k not in ("thresholds", "planner_name")}
+
+    for name in PRESET_THRESHOLDS:
+        assert options(name) == options("te_gameformer"), name
+
+
+def test_synth14_scenario_filter_lists_every_family():
+    config = OmegaConf.load(CONFIG_DIR / "scenario_filter" / "synth14.yaml")
+    assert sorted(config.scenario_types) == sorted(FAMILIES)
+    builder = OmegaConf.load(CONFIG_DIR / "scenario_builder" / "synth14.yaml")
+    assert builder._target_ == "nuplan_te_planner.devkit.scenario.Synth14ScenarioBuilder"
+
+
+@pytest.mark.parametrize("split", ["test14-random", "test14-hard", "val14"])
+def test_split_filters_hold_the_published_splits(split):
+    published = CONFIG_DIR.parents[1] / "shared" / "nuplan" / "splits" / f"{split}.yaml"
+    if not published.exists():
+        pytest.skip(f"{published} is absent (../shared holds the published splits)")
+    ours = OmegaConf.load(CONFIG_DIR / "scenario_filter" / f"{split.replace('-', '_')}.yaml")
+    assert OmegaConf.to_container(ours) == OmegaConf.to_container(OmegaConf.load(published))

@@ -1,0 +1,225 @@
+"""The nuPlan adapter against the real devkit: GeoPackage export, AbstractScenario, PlannerInput -> Scene, the
+AbstractPlanner, and the Hydra planner configs. Skips where nuplan-devkit (or geopandas / pyogrio, which it needs) is
+not installed; tests/test_devkit_simulation.py runs nuPlan's run_simulation end to end."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("nuplan", reason="nuplan-devkit is not installed (see README, section nuPlan)")
+pytest.importorskip("geopandas", reason="geopandas (a nuplan-devkit dependency) is not installed")
+
+from hydra.utils import instantiate  # noqa: E402
+from nuplan.common.actor_state.state_representation import Point2D  # noqa: E402
+from nuplan.common.maps.maps_datatypes import SemanticMapLayer  # noqa: E402
+from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
+from nuplan.planning.simulation.observation.observation_type import DetectionsTracks, Sensors  # noqa: E402
+from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput  # noqa: E402
+from nuplan.planning.simulation.simulation_time_controller.simulation_iteration import (  # noqa: E402
+    SimulationIteration,
+)
+from omegaconf import OmegaConf  # noqa: E402
+from test_configs import CONFIG_DIR, PRESET_THRESHOLDS  # noqa: E402
+
+from nuplan_te_planner.devkit.planner import TEGameFormerPlanner  # noqa: E402
+from nuplan_te_planner.devkit.scenario import Synth14Scenario, build_scenario  # noqa: E402
+from nuplan_te_planner.features import FeatureBuilder  # noqa: E402
+from nuplan_te_planner.model import GameFormer  # noqa: E402
+from nuplan_te_planner.planner import PlannerConfig  # noqa: E402
+
+LIGHTS = "starting_straight_traffic_light_intersection_traversal"
+
+
+@pytest.fixture(scope="module")
+def maps_root(tmp_path_factory) -> str:
+    return str(tmp_path_factory.mktemp("synth14_maps"))
+
+
+@pytest.fixture(scope="module")
+def light_scenario(maps_root) -> Synth14Scenario:
+    return build_scenario(LIGHTS, 0, maps_root)
+
+
+def _planner_input(scenario: Synth14Scenario, iteration: int = 0) -> PlannerInput:
+    """What nuPlan's Simulation hands the planner at iteration 0 (2 s buffer + the current state)."""
+    history = SimulationHistoryBuffer.initialize_from_scenario(22, scenario, DetectionsTracks)
+    history.append(scenario.initial_ego_state, scenario.initial_tracked_objects)
+    lights = list(scenario.get_traffic_light_status_at_iteration(iteration))
+    return PlannerInput(SimulationIteration(scenario.get_time_point(iteration), iteration), history, lights)
+
+
+def _initialized(planner: TEGameFormerPlanner, scenario: Synth14Scenario) -> TEGameFormerPlanner:
+    planner.initialize(
+        PlannerInitialization(scenario.get_route_roadblock_ids(), scenario.get_mission_goal(), scenario.map_api)
+    )
+    return planner
+
+
+def _random_planner(**kwargs) -> TEGameFormerPlanner:
+    return TEGameFormerPlanner(config=PlannerConfig(), **kwargs)
+
+
+# ---------------------------------------------------------------------------------------------- map export
+@pytest.mark.parametrize("scenario_type", ["following_lane_with_lead", LIGHTS, "traversing_pickup_dropoff"])
+def test_exported_map_serves_lanes_route_and_lights(maps_root, scenario_type):
+    scenario = build_scenario(scenario_type, 1, maps_root)
+    synth, export, map_api = scenario.synth14, scenario.map_export, scenario.map_api
+    # every Synth14 lane is a nuPlan lane (or connector) with its centre line (ends trimmed by at most 1 m)
+    for k, lane_id in enumerate(synth.map.lanes.ids):
+        fid = str(export.lane_fid[lane_id])
+        layer = SemanticMapLayer.LANE_CONNECTOR if synth.map.lanes.is_connector[k] else SemanticMapLayer.LANE
+        lane = map_api.get_map_object(fid, layer)
+        assert lane is not None, lane_id
+        nuplan_line = np.array([[s.x, s.y] for s in lane.baseline_path.discrete_path])
+        synth_line = synth.map.lanes.centerlines.element(k)
+        assert np.linalg.norm(nuplan_line[-1] - synth_line[-1]) <= 1.01
+        assert np.linalg.norm(nuplan_line[0] - synth_line[0]) <= 1.01
+    # the route is a chain of roadblocks, each leading into the next, through nuPlan's own graph
+    blocks = [
+        map_api.get_map_object(r, SemanticMapLayer.ROADBLOCK)
+        or map_api.get_map_object(r, SemanticMapLayer.ROADBLOCK_CONNECTOR)
+        for r in scenario.get_route_roadblock_ids()
+    ]
+    assert all(b is not None for b in blocks)
+    for block, following in zip(blocks[:-1], blocks[1:]):
+        assert following.id in [edge.id for edge in block.outgoing_edges]
+    # the ego starts inside the drivable area and on a route lane
+    start = scenario.initial_ego_state.rear_axle
+    assert map_api.is_in_layer(Point2D(start.x, start.y), SemanticMapLayer.DRIVABLE_AREA)
+    # light-controlled connectors carry their stop lines
+    for lane_id in synth.map.light_lanes:
+        connector = map_api.get_map_object(str(export.lane_fid[lane_id]), SemanticMapLayer.LANE_CONNECTOR)
+        assert connector.has_traffic_lights()
+
+
+# ---------------------------------------------------------------------------------------------- scene builder
+def test_scene_from_planner_input_matches_the_native_scene(light_scenario):
+    """The devkit path (AbstractScenario -> history buffer -> SceneBuilder) gives the model the same ego and agent
+    features as the devkit-free runner's Scene of the same moment, and the same light states."""
+    planner = _initialized(_random_planner(), light_scenario)
+    planner_input = _planner_input(light_scenario)
+    scene = planner._scenes.build(planner_input.history, planner_input.traffic_light_data)
+    synth = light_scenario.synth14
+    native = synth.scene(synth.start_step)
+    np.testing.assert_allclose(scene.ego.pose, native.ego.pose, atol=1e-9)
+    np.testing.assert_allclose(scene.ego.time_s, native.ego.time_s, atol=1e-9)
+    np.testing.assert_allclose(scene.ego.velocity_body, native.ego.velocity_body, atol=1e-9)
+    builder = FeatureBuilder()
+    ours, theirs = builder.build(scene), builder.build(native)
+    np.testing.assert_allclose(ours.arrays["ego_agent_past"], theirs.arrays["ego_agent_past"], atol=1e-5)
+    np.testing.assert_allclose(ours.arrays["neighbor_agents_past"], theirs.arrays["neighbor_agents_past"], atol=1e-4)
+    assert ours.neighbor_tokens == theirs.neighbor_tokens
+    # light states reach the lanes they belong to
+    lane_id_of = light_scenario.map_export.lane_id_of
+    native_light = dict(zip(native.map.lanes.ids, native.map.lanes.traffic_light))
+    for lane, light in zip(scene.map.lanes.ids, scene.map.lanes.traffic_light):
+        if lane_id_of.get(lane) in native_light:
+            assert light == native_light[lane_id_of[lane]], lane
+    assert scene.map.lanes.on_route.any() and len(scene.map.drivable_area) > 0
+
+
+def test_short_history_buffer_still_gives_a_21_step_scene(light_scenario):
+    planner = _initialized(_random_planner(), light_scenario)
+    history = SimulationHistoryBuffer.initialize_from_list(
+        3, [light_scenario.initial_ego_state], [light_scenario.initial_tracked_objects], 0.1
+    )
+    scene = planner._scenes.build(history, [])
+    assert len(scene.ego.time_s) == 21 and np.all(np.diff(scene.ego.time_s) > 0)
+    np.testing.assert_allclose(scene.ego.pose, np.repeat(scene.ego.pose[-1:], 21, axis=0))
+
+
+# ---------------------------------------------------------------------------------------------- planner
+def test_planner_returns_an_8_s_trajectory_from_now(light_scenario):
+    planner = _initialized(_random_planner(thresholds=(30.0, 28.0)), light_scenario)
+    planner_input = _planner_input(light_scenario)
+    trajectory = planner.compute_trajectory(planner_input)
+    states = trajectory.get_sampled_trajectory()
+    now = light_scenario.get_time_point(0)
+    assert states[0].time_point.time_us == now.time_us
+    assert trajectory.end_time.time_s - now.time_s >= 8.0 - 1e-9
+    poses = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
+    assert np.isfinite(poses).all()
+    start = light_scenario.initial_ego_state.rear_axle
+    np.testing.assert_allclose(poses[0], [start.x, start.y, start.heading], atol=1e-6)
+    report = planner.last_report
+    assert report is not None and report.agent_decodes > 0
+    assert planner.name() == "te_gameformer" and planner.observation_type() is DetectionsTracks
+
+
+def test_planner_thresholds_reach_the_model_and_change_at_run_time(light_scenario):
+    planner = _initialized(_random_planner(thresholds=(40.0, 30.0)), light_scenario)
+    assert planner._planner.model.gate.config.thresholds == (40.0, 30.0)
+    planner.set_thresholds(None)
+    assert planner._planner.model.gate.config.thresholds is None
+
+
+def test_an_unreadable_observation_gives_a_logged_stop_not_a_crash(light_scenario, caplog):
+    planner = _initialized(_random_planner(), light_scenario)
+    ego = light_scenario.initial_ego_state
+    history = SimulationHistoryBuffer.initialize_from_list(3, [ego], [Sensors(pointcloud=None, images=None)], 0.1)
+    planner_input = PlannerInput(SimulationIteration(ego.time_point, 0), history, [])
+    with caplog.at_level(logging.ERROR, logger="nuplan_te_planner.devkit.planner"):
+        trajectory = planner.compute_trajectory(planner_input)
+    assert "could not build the scene" in caplog.text
+    states = trajectory.get_sampled_trajectory()
+    speeds = np.array([s.dynamic_car_state.rear_axle_velocity_2d.x for s in states])
+    assert speeds[-1] == 0.0 and np.all(np.diff(speeds) <= 1e-9)
+    assert trajectory.end_time.time_s - ego.time_point.time_s >= 8.0 - 1e-9
+
+
+def test_compute_before_initialize_is_a_clear_error(light_scenario):
+    with pytest.raises(RuntimeError, match="initialize"):
+        _random_planner().compute_planner_trajectory(_planner_input(light_scenario))
+
+
+def test_missing_checkpoint_fails_at_initialize_with_its_path(light_scenario, tmp_path):
+    planner = TEGameFormerPlanner(checkpoint_path=str(tmp_path / "missing.pth"))
+    with pytest.raises(FileNotFoundError, match="missing.pth"):
+        _initialized(planner, light_scenario)
+
+
+# ---------------------------------------------------------------------------------------------- hydra configs
+@pytest.mark.parametrize("preset", sorted(PRESET_THRESHOLDS))
+def test_planner_configs_instantiate_the_planner(preset, monkeypatch):
+    monkeypatch.delenv("TE_GAMEFORMER_CHECKPOINT", raising=False)
+    config = OmegaConf.load(CONFIG_DIR / "planner" / f"{preset}.yaml")
+    planner = instantiate(config[preset])
+    assert isinstance(planner, TEGameFormerPlanner)
+    assert planner.name() == preset
+    assert planner.config.thresholds == PRESET_THRESHOLDS[preset]
+    assert planner.checkpoint_path is None
+
+
+def test_random_weights_are_reproducible_per_seed(light_scenario):
+    a = _initialized(_random_planner(seed=3), light_scenario)._planner.model
+    b = _initialized(_random_planner(seed=3), light_scenario)._planner.model
+    assert isinstance(a, GameFormer)
+    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert np.array_equal(x.numpy(), y.numpy()), name
+
+
+@pytest.mark.parametrize("entry", ["default_simulation", "default_submission_planner"])
+def test_nuplan_entry_points_compose_the_presets(entry, monkeypatch):
+    """run_simulation's and the leaderboard's run_submission_planner's configs, with config/ on the search path."""
+    import nuplan.planning.script as script
+    from hydra import compose, initialize_config_dir
+    from nuplan.planning.script.builders.planner_builder import build_planners
+
+    from nuplan_te_planner.devkit.simulation import search_path_override
+
+    monkeypatch.delenv("TE_GAMEFORMER_CHECKPOINT", raising=False)
+    config_dir = str(Path(script.__file__).parent / "config" / "simulation")
+    overrides = ["planner=te_gameformer_test14_hard_reactive", "output_dir=/tmp/unused", search_path_override()]
+    if entry == "default_simulation":
+        overrides += ["+simulation=closed_loop_reactive_agents", "scenario_builder=synth14", "scenario_filter=synth14"]
+    with initialize_config_dir(config_dir=config_dir, version_base=None):
+        cfg = compose(entry, overrides=overrides)
+    (planner,) = build_planners(cfg.planner, None)
+    assert isinstance(planner, TEGameFormerPlanner)
+    assert planner.config.thresholds == (40.0, 30.0)
+    if entry == "default_simulation":
+        assert cfg.scenario_builder._target_.endswith("Synth14ScenarioBuilder")
