@@ -73,7 +73,9 @@ def half_frozen_threshold(model: GameFormer, inputs: Dict[str, torch.Tensor]) ->
         out, _ = model(inputs)
     neighbours = out["agent_valid"].clone()
     neighbours[:, 0] = False
-    return float(out["level_0_entropy"][neighbours].median().item())
+    # quantile averages the two middle values (torch's median takes the lower one), so that with an even number of
+    # neighbours exactly half lie below the threshold
+    return float(torch.quantile(out["level_0_entropy"][neighbours].double(), 0.5).item())
 
 
 def bench_device(model: GameFormer, device: torch.device, batches: List[int], warmup: int, runs: int) -> List[Row]:

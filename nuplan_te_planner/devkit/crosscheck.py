@@ -9,7 +9,7 @@ aggregation are nuPlan's on the same driving; ``te-planner crosscheck`` prints t
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -44,8 +44,12 @@ class CrosscheckRow:
 
 
 def run_history_from_log(log: SimulationLog, challenge: str) -> RunHistory:
-    """A nuPlan simulation log of a Synth14 scenario as the runner's :class:`RunHistory`."""
-    scenario = log.scenario.synth14
+    """A nuPlan simulation log of a Synth14 scenario as the runner's :class:`RunHistory`.
+
+    nuPlan simulates iterations ``0 .. n-2`` of an ``n``-iteration scenario and compares with the expert's ``n``
+    states; the runner's scenario is cut to the same ``n - 1`` steps so that its expert reference is the same.
+    """
+    scenario = replace(log.scenario.synth14, duration_steps=log.scenario.get_number_of_iterations() - 1)
     samples = log.simulation_history.data
     egos = [sample.ego_state for sample in samples]
     time_s = np.array([e.time_point.time_s for e in egos])

@@ -5,7 +5,8 @@ aggregators) runs the Synth14 suite without the nuPlan dataset. One scenario is 
 log (expert ego, agents, traffic lights at 0.1 s, 3 s of past, 15 s of simulation and 8 s after) is served through
 the ``AbstractScenario`` interface, and its map through the devkit's real ``NuPlanMap`` (:mod:`.gpkg`).
 
-Iteration 0 is the Synth14 start step; there are ``duration_steps + 1`` iterations (15 s at 0.1 s). Tokens are
+Iteration 0 is the Synth14 start step; there are ``duration_steps`` iterations (150: 0 .. 14.9 s, as a 15 s nuPlan
+scenario at 0.1 s has; nuPlan's open-loop metrics assume a multiple of 10). Tokens are
 ``<type>_<seed>``; the log name is ``synth14_<type>``; the map name is :data:`.gpkg.LOCATION`.
 """
 
@@ -125,7 +126,7 @@ class Synth14Scenario(AbstractScenario):
         return DT_S
 
     def get_number_of_iterations(self) -> int:
-        return self._scenario.duration_steps + 1
+        return self._scenario.duration_steps
 
     # ------------------------------------------------------------------------------------------ time
     def _step(self, iteration: int) -> int:
