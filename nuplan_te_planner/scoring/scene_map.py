@@ -131,7 +131,7 @@ class ScoringMap:
                 self.warnings.append(
                     f"scene has no lane polygons: using centre lines buffered by {config.lane_half_width_m} m"
                 )
-        self.lane_tree = shapely.STRtree(self.lane_polygons) if len(lanes) else None
+        shapely.prepare(self.lane_polygons)  # point-in-lane tests query with them (see lanes_containing)
 
         drivable = _rings_to_polygons(scene.map.drivable_area)
         if len(drivable) == 0 and len(lanes):
@@ -220,10 +220,12 @@ class ScoringMap:
         """
         points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
         inside = np.zeros((len(points), self.num_lanes), dtype=bool)
-        if self.lane_tree is None or len(points) == 0:
+        if self.num_lanes == 0 or len(points) == 0:
             return inside
         geometries = shapely.points(points) if geometries is None else geometries
-        point_idx, lane_idx = self.lane_tree.query(geometries, predicate="intersects")
+        # The (few, prepared) lane polygons query a tree of the (many) points: 4x faster than points querying the
+        # polygon tree (7.3 -> 1.4-2.0 ms for 4510 points), same result.
+        lane_idx, point_idx = shapely.STRtree(geometries).query(self.lane_polygons, predicate="intersects")
         inside[point_idx, lane_idx] = True
         return inside
 
