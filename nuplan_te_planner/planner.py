@@ -433,13 +433,9 @@ class TEPlanner:
         straight ahead otherwise."""
         report.decision = decision
         report.chosen = -1
-        t = times - times[0]
         speed0 = max(ego_state.speed_mps, 0.0)
         decel = self.config.braking_deceleration_mps2
-        stop_time = speed0 / decel
-        tt = np.minimum(t, stop_time)
-        distance = speed0 * tt - 0.5 * decel * tt**2
-        speed = np.maximum(speed0 - decel * t, 0.0)
+        t, distance, speed, accel = braking_profile(speed0, times, decel)
         anchor = ego_state.pose
         path = scoring_map.route_path
         pose = None
@@ -453,10 +449,24 @@ class TEPlanner:
                 pose = np.concatenate([xy, headings_from_positions(xy, anchor[2], min_step_m=0.02)[:, None]], -1)
         if pose is None:
             return straight_stop(anchor, speed0, times, decel)
-        accel = np.where(t < stop_time, -decel, 0.0) if speed0 > 0 else np.zeros_like(t)
         return PlannedTrajectory(
             times, pose, speed, accel, np.concatenate([np.diff(np.unwrap(pose[:, 2])) / np.diff(t), [0.0]])
         )
+
+
+def braking_profile(
+    speed_mps: float, time_s: np.ndarray, deceleration_mps2: float
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Constant braking from ``speed_mps`` to a standstill on the time axis ``time_s`` (``time_s[0]`` = now):
+    elapsed time [s], distance travelled [m], speed [m/s] and acceleration [m/s^2], each ``(N,)``."""
+    t = np.asarray(time_s, dtype=np.float64) - time_s[0]
+    speed0 = max(float(speed_mps), 0.0)
+    stop_time = speed0 / deceleration_mps2
+    tt = np.minimum(t, stop_time)
+    distance = speed0 * tt - 0.5 * deceleration_mps2 * tt**2
+    speed = np.maximum(speed0 - deceleration_mps2 * t, 0.0)
+    accel = np.where(t < stop_time, -deceleration_mps2, 0.0) if speed0 > 0 else np.zeros_like(t)
+    return t, distance, speed, accel
 
 
 def straight_stop(
@@ -465,14 +475,8 @@ def straight_stop(
     """Brake at ``deceleration_mps2`` to a standstill straight ahead of ``pose`` (rear axle x, y, heading, global
     frame), on the absolute time axis ``time_s`` (``time_s[0]`` = now). The last-resort trajectory: it needs no map.
     """
-    t = np.asarray(time_s, dtype=np.float64) - time_s[0]
-    speed0 = max(float(speed_mps), 0.0)
-    stop_time = speed0 / deceleration_mps2
-    tt = np.minimum(t, stop_time)
-    distance = speed0 * tt - 0.5 * deceleration_mps2 * tt**2
+    t, distance, speed, accel = braking_profile(speed_mps, time_s, deceleration_mps2)
     direction = np.array([math.cos(pose[2]), math.sin(pose[2])])
     xy = np.asarray(pose[:2], dtype=np.float64)[None] + distance[:, None] * direction[None]
     poses = np.concatenate([xy, np.full((len(t), 1), float(pose[2]))], -1)
-    speed = np.maximum(speed0 - deceleration_mps2 * t, 0.0)
-    accel = np.where(t < stop_time, -deceleration_mps2, 0.0) if speed0 > 0 else np.zeros_like(t)
     return PlannedTrajectory(np.asarray(time_s, dtype=np.float64), poses, speed, accel, np.zeros_like(t))

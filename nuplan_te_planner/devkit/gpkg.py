@@ -388,10 +388,3 @@ def _link_or_copy(source: str, target: str) -> None:
         os.link(source, target)
     except OSError:
         shutil.copyfile(source, target)
-
-
-def load_map(export: MapExport) -> object:
-    """The devkit's ``NuPlanMap`` over an exported map."""
-    from nuplan.common.maps.nuplan_map.map_factory import get_maps_api
-
-    return get_maps_api(export.maps_root, export.map_version, export.location)
