@@ -4,6 +4,9 @@ te-planner simulate --suite synth14 --challenge all --planner te_planner --scena
 te-planner render --type waiting_for_pedestrian_to_cross --seed 0 --out DIR [--gif]
 te-planner nuplan --challenge all --planner te_gameformer --out DIR [HYDRA_OVERRIDE ...]   (needs nuplan-devkit)
 te-planner crosscheck DIR [--planner NAME]   (our metrics on nuPlan's own simulation logs, next to nuPlan's scores)
+te-planner dataset --out DIR [--seeds 1000 30] [--stride 5]   (Synth14 training samples, GameFormer-Planner's layout)
+te-planner nuplan-dataset --scenario-builder nuplan --scenario-filter F --out DIR [OVERRIDE ...]   (needs the devkit)
+te-planner train --train DIR [--valid DIR] --out DIR [--epochs 20] ...   (GameFormer by imitation; state dicts)
 """
 
 from __future__ import annotations
@@ -103,6 +106,65 @@ def _crosscheck(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset(args: argparse.Namespace) -> int:
+    from nuplan_te_planner.scenarios.families import FAMILIES, generate
+    from nuplan_te_planner.training import synth14_sample_steps, synth14_samples, write_samples
+
+    names = sorted(FAMILIES) if args.types is None else list(args.types)
+    unknown = set(names) - set(FAMILIES)
+    if unknown:
+        raise KeyError(f"unknown scenario types {sorted(unknown)}; known: {sorted(FAMILIES)}")
+    first, count = args.seeds
+    written = 0
+    for name in names:
+        for seed in range(first, first + count):
+            scenario = generate(name, seed)
+            written += len(
+                write_samples(synth14_samples(scenario, synth14_sample_steps(scenario, args.stride)), args.out)
+            )
+    print(
+        f"{written} samples ({len(names)} types x seeds {first}..{first + count - 1}, every {args.stride} steps) "
+        f"in {args.out}"
+    )
+    return 0
+
+
+def _nuplan_dataset(args: argparse.Namespace) -> int:
+    from nuplan_te_planner.devkit.training_data import export_scenarios, scenarios_from_config
+
+    scenarios = scenarios_from_config(args.scenario_builder, args.scenario_filter, args.out, args.overrides)
+    summary = export_scenarios(scenarios, args.out, args.stride)
+    print(
+        f"{summary.samples} samples from {summary.scenarios - len(summary.skipped)} of {summary.scenarios} scenarios "
+        f"(every {args.stride} iterations) in {args.out}"
+        + (f"; skipped (too little future logged): {', '.join(summary.skipped)}" if summary.skipped else "")
+    )
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from nuplan_te_planner.training import SampleSet, TrainConfig, train
+
+    config = TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        learning_rate=args.lr,
+        lr_milestones=tuple(args.lr_milestones),
+        seed=args.seed,
+        device=args.device,
+        encoder_layers=args.encoder_layers,
+        decoder_levels=args.decoder_levels,
+        max_steps_per_epoch=args.max_steps_per_epoch,
+    )
+    train_set = SampleSet.from_directory(args.train, neighbors=config.neighbors)
+    valid_set = SampleSet.from_directory(args.valid, neighbors=config.neighbors) if args.valid else None
+    print(f"{len(train_set)} training samples, {len(valid_set) if valid_set else 0} validation samples")
+    logs = train(train_set, valid_set, args.out, config, init_checkpoint=args.init, progress=not args.quiet)
+    best = min(logs, key=lambda log: (log.valid or log.train)["planner_ade"])
+    print(f"best epoch {best.epoch}: {best.row()}\nstate dicts and train_log.csv in {args.out}/ (best.pth)")
+    return 0
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="te-planner", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log warnings of every planner step")
@@ -143,6 +205,42 @@ def main(argv: Optional[List[str]] = None) -> int:
     chk.add_argument("run_dir", help="a run_simulation output_dir (one challenge)")
     chk.add_argument("--planner", default=None, help="only this planner's logs")
     chk.set_defaults(func=_crosscheck)
+    data = sub.add_parser("dataset", help="write Synth14 training samples (GameFormer-Planner's processed-data layout)")
+    data.add_argument("--out", required=True)
+    data.add_argument("--types", nargs="+", default=None, help="scenario types (default: all 14)")
+    data.add_argument(
+        "--seeds",
+        type=int,
+        nargs=2,
+        default=(1000, 30),
+        metavar=("FIRST", "COUNT"),
+        help="seeds per type (default 1000 30; the evaluation suite uses seeds from 0, keep them apart)",
+    )
+    data.add_argument("--stride", type=int, default=5, help="log steps between samples")
+    data.set_defaults(func=_dataset)
+    nds = sub.add_parser("nuplan-dataset", help="training samples from nuPlan scenarios (needs nuplan-devkit)")
+    nds.add_argument("--scenario-builder", default="nuplan", help="nuPlan's (nuplan, nuplan_mini) or synth14")
+    nds.add_argument("--scenario-filter", default="test14_random", help="a scenario_filter config name")
+    nds.add_argument("--out", required=True, help="sample directory (also nuPlan's output_dir)")
+    nds.add_argument("--stride", type=int, default=5, help="iterations between samples")
+    nds.add_argument("overrides", nargs="*", help="further Hydra overrides, e.g. scenario_builder.data_root=...")
+    nds.set_defaults(func=_nuplan_dataset)
+    tr = sub.add_parser("train", help="train GameFormer by imitation (GameFormer-Planner's recipe by default)")
+    tr.add_argument("--train", required=True, help="a directory of sample .npz files")
+    tr.add_argument("--valid", default=None)
+    tr.add_argument("--out", required=True)
+    tr.add_argument("--epochs", type=int, default=20)
+    tr.add_argument("--batch-size", type=int, default=32)
+    tr.add_argument("--lr", type=float, default=1e-4)
+    tr.add_argument("--lr-milestones", type=int, nargs="*", default=[10, 12, 14, 16, 18])
+    tr.add_argument("--max-steps-per-epoch", type=int, default=None)
+    tr.add_argument("--encoder-layers", type=int, default=3)
+    tr.add_argument("--decoder-levels", type=int, default=2)
+    tr.add_argument("--seed", type=int, default=3407)
+    tr.add_argument("--device", default="cpu")
+    tr.add_argument("--init", default=None, help="a state dict to start from")
+    tr.add_argument("--quiet", action="store_true")
+    tr.set_defaults(func=_train)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
     try:

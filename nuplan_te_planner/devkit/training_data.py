@@ -1,0 +1,161 @@
+"""nuPlan scenarios -> training samples (GameFormer-Planner's processed-data layout) for ``te-planner train``.
+
+For an ``AbstractScenario`` (a nuPlan database scenario, or a Synth14 one) and an iteration, the inputs are built the
+way the planner builds them in simulation: a history buffer of 2 s at 0.1 s (``get_ego_past_trajectory`` /
+``get_past_tracked_objects`` plus the current state) goes through :class:`~.scene_builder.SceneBuilder` and the
+feature builder; the targets are ``get_ego_future_trajectory`` / ``get_future_tracked_objects`` over 8 s at 0.1 s,
+matched to the neighbour rows by track token.
+
+A scenario too short for 8 s of future raises ``ValueError`` from :func:`scenario_samples`; :func:`export_scenarios`
+logs it and goes on with the next scenario, and says how many it skipped. :func:`scenarios_from_config` gets the
+scenarios the way ``run_simulation`` does, from nuPlan's Hydra groups (``scenario_builder=nuplan``, a
+``scenario_filter``), so ``te-planner nuplan-dataset`` exports any nuPlan split.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, List, Optional, Sequence
+
+import numpy as np
+
+from nuplan_te_planner.devkit import require_devkit
+
+require_devkit()
+
+from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario  # noqa: E402
+from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
+
+from nuplan_te_planner.devkit.scene_builder import AGENT_TYPE_OF, SceneBuilder  # noqa: E402
+from nuplan_te_planner.devkit.simulation import search_path_override  # noqa: E402
+from nuplan_te_planner.features import FeatureBuilder  # noqa: E402
+from nuplan_te_planner.training.samples import (  # noqa: E402
+    TARGET_STEPS,
+    TrainingSample,
+    future_targets,
+    make_sample,
+    write_samples,
+)
+
+logger = logging.getLogger(__name__)
+
+PAST_HORIZON_S = 2.0
+PAST_SAMPLES = 20
+FUTURE_HORIZON_S = 8.0
+
+
+def _future_arrays(detections: Sequence[object]):
+    """Per-step ``DetectionsTracks`` -> track tokens, ``(T, A, 3)`` box-centre poses and ``(T, A)`` observed."""
+    tokens: dict = {}
+    for detection in detections:
+        for obj in detection.tracked_objects.tracked_objects:
+            if obj.tracked_object_type in AGENT_TYPE_OF and obj.track_token not in tokens:
+                tokens[obj.track_token] = len(tokens)
+    steps = len(detections)
+    pose = np.zeros((steps, len(tokens), 3))
+    observed = np.zeros((steps, len(tokens)), dtype=bool)
+    for t, detection in enumerate(detections):
+        objects = [o for o in detection.tracked_objects.tracked_objects if o.tracked_object_type in AGENT_TYPE_OF]
+        if not objects:
+            continue
+        column = np.array([tokens[o.track_token] for o in objects], dtype=np.int64)
+        pose[t, column] = [[o.center.x, o.center.y, o.center.heading] for o in objects]
+        observed[t, column] = True
+    return tuple(tokens), pose, observed
+
+
+def scenario_samples(
+    scenario: AbstractScenario,
+    iterations: Iterable[int],
+    scene_builder: Optional[SceneBuilder] = None,
+    feature_builder: Optional[FeatureBuilder] = None,
+) -> List[TrainingSample]:
+    """Samples of ``scenario`` at the given iterations (named ``<log>_<token>_<iteration>``).
+
+    :raises ValueError: when an iteration lacks 8 s of future (or the scenario's 2 s of past).
+    """
+    scene_builder = scene_builder or SceneBuilder(scenario.map_api, scenario.get_route_roadblock_ids())
+    feature_builder = feature_builder or FeatureBuilder()
+    out = []
+    for iteration in iterations:
+        ego_states = [*scenario.get_ego_past_trajectory(iteration, PAST_HORIZON_S, PAST_SAMPLES)]
+        ego_states.append(scenario.get_ego_state_at_iteration(iteration))
+        observations = [*scenario.get_past_tracked_objects(iteration, PAST_HORIZON_S, PAST_SAMPLES)]
+        observations.append(scenario.get_tracked_objects_at_iteration(iteration))
+        history = SimulationHistoryBuffer.initialize_from_list(len(ego_states), ego_states, observations)
+        lights = list(scenario.get_traffic_light_status_at_iteration(iteration))
+        scene = scene_builder.build(history, lights, iteration)
+        features = feature_builder.build(scene)
+
+        ego_future = [*scenario.get_ego_future_trajectory(iteration, FUTURE_HORIZON_S, TARGET_STEPS)]
+        detections = [*scenario.get_future_tracked_objects(iteration, FUTURE_HORIZON_S, TARGET_STEPS)]
+        if len(ego_future) != TARGET_STEPS or len(detections) != TARGET_STEPS:
+            raise ValueError(
+                f"{scenario.token} iteration {iteration}: {len(ego_future)} ego / {len(detections)} agent future "
+                f"states, {TARGET_STEPS} needed"
+            )
+        ego_pose = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in ego_future])
+        tokens, pose, observed = _future_arrays(detections)
+        targets = future_targets(features, scene.ego.current_pose, ego_pose, tokens, pose, observed)
+        out.append(make_sample(f"{scenario.log_name}_{scenario.token}_{iteration:04d}", features, targets))
+    return out
+
+
+@dataclass(frozen=True)
+class ExportSummary:
+    samples: int
+    scenarios: int
+    skipped: Sequence[str]
+
+
+def export_scenarios(scenarios: Iterable[AbstractScenario], directory: str, stride: int = 5) -> ExportSummary:
+    """Write every ``stride``-th iteration of each scenario as a sample file; a scenario that cannot give samples
+    (too little future logged) is logged and skipped."""
+    written, count, skipped = 0, 0, []
+    for scenario in scenarios:
+        count += 1
+        iterations = range(0, scenario.get_number_of_iterations(), stride)
+        try:
+            samples = scenario_samples(scenario, iterations)
+        except ValueError as error:
+            logger.warning("skipping scenario %s: %s", scenario.token, error)
+            skipped.append(scenario.token)
+            continue
+        written += len(write_samples(samples, directory))
+    if skipped:
+        logger.warning("%d of %d scenarios skipped (see the warnings above)", len(skipped), count)
+    return ExportSummary(written, count, tuple(skipped))
+
+
+def scenarios_from_config(
+    scenario_builder: str = "nuplan",
+    scenario_filter: str = "test14_random",
+    output_dir: str = "results/nuplan_dataset",
+    overrides: Sequence[str] = (),
+) -> List[AbstractScenario]:
+    """The scenarios nuPlan's ``run_simulation`` would run for these config groups (this package's ``config/`` and
+    nuPlan's own), built by the devkit's scenario builder and filter, sequentially.
+
+    :param overrides: further Hydra overrides, e.g. ``scenario_builder.data_root=/data/nuplan``.
+    """
+    import nuplan.planning.script as script
+    from hydra import compose, initialize_config_dir
+    from nuplan.planning.script.builders.scenario_building_builder import build_scenario_builder
+    from nuplan.planning.script.builders.scenario_filter_builder import build_scenario_filter
+    from nuplan.planning.utils.multithreading.worker_sequential import Sequential
+
+    simulation_configs = Path(script.__file__).resolve().parent / "config" / "simulation"
+    with initialize_config_dir(config_dir=str(simulation_configs), version_base=None):
+        cfg = compose(
+            "default_simulation",
+            overrides=[
+                search_path_override(),
+                f"scenario_builder={scenario_builder}",
+                f"scenario_filter={scenario_filter}",
+                f"output_dir={output_dir}",
+                *overrides,
+            ],
+        )
+    return build_scenario_builder(cfg).get_scenarios(build_scenario_filter(cfg.scenario_filter), Sequential())

@@ -1,0 +1,40 @@
+"""Training GameFormer by imitation: samples (inputs + logged futures), GameFormer's loss, the training loop.
+
+Devkit-free. Samples come from Synth14 here (:func:`synth14_samples`) and from nuPlan scenarios through
+:mod:`nuplan_te_planner.devkit.training_data`; both write GameFormer-Planner's processed-data layout.
+"""
+
+from nuplan_te_planner.training.loss import LossTerms, gameformer_loss, imitation_loss, planning_loss
+from nuplan_te_planner.training.samples import (
+    FILE_KEYS,
+    TARGET_STEPS,
+    SampleSet,
+    TrainingSample,
+    future_targets,
+    make_sample,
+    synth14_sample_steps,
+    synth14_samples,
+    write_samples,
+)
+from nuplan_te_planner.training.trainer import EpochLog, TrainConfig, evaluate, motion_metrics, train
+
+__all__ = [
+    "FILE_KEYS",
+    "TARGET_STEPS",
+    "EpochLog",
+    "LossTerms",
+    "SampleSet",
+    "TrainConfig",
+    "TrainingSample",
+    "evaluate",
+    "future_targets",
+    "gameformer_loss",
+    "imitation_loss",
+    "make_sample",
+    "motion_metrics",
+    "planning_loss",
+    "synth14_sample_steps",
+    "synth14_samples",
+    "train",
+    "write_samples",
+]

@@ -1,0 +1,117 @@
+"""GameFormer's training objective: the level-k imitation loss of every game level plus the planning loss.
+
+Per level ``k`` and agent (the ego and the decoded neighbours) the mode closest to the logged future (mean distance
+over the observed steps) is the *best mode*; the loss is the negative log-likelihood of the logged positions under that
+mode's axis-aligned Gaussians (log sigma clamped to [-2, 2]) plus the cross-entropy of the mode scores towards the
+best mode (label smoothing 0.2). The planner head's plan gets a smooth-L1 loss on (x, y, heading) plus one more on its
+final state. These are the terms and constants of GameFormer-Planner's training.
+
+One deliberate difference: GameFormer-Planner averages the Gaussian term over every (agent, step), including agents
+and steps with no logged future (their predictions are zeroed, but the log-sigma terms still count). Here unobserved
+(agent, step) pairs are left out of every term (``mask_unobserved=True``, default); ``False`` reproduces the original
+averaging, for comparing with checkpoints trained by GameFormer-Planner's script.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, Tuple
+
+import torch
+import torch.nn.functional as F
+
+LOG_SIGMA_RANGE = (-2.0, 2.0)
+SCORE_LABEL_SMOOTHING = 0.2
+
+
+@dataclass(frozen=True)
+class LossTerms:
+    """The total (to minimise) and its parts, each a scalar tensor."""
+
+    total: torch.Tensor
+    imitation: torch.Tensor
+    planning: torch.Tensor
+    per_level: Tuple[torch.Tensor, ...]
+
+
+def observed_mask(futures: torch.Tensor) -> torch.Tensor:
+    """``(..., T, 3) -> (..., T)``: a step is observed unless its x and y are both exactly 0 (the padding rule)."""
+    return futures[..., :2].ne(0).any(-1)
+
+
+def best_modes(trajectories: torch.Tensor, truth: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+    """``(B, N, M, T, >=2)`` predictions, ``(B, N, T, >=2)`` truth, ``(B, N, T)`` mask -> ``(B, N)`` best mode index."""
+    distance = torch.linalg.norm(trajectories[..., :2] - truth[:, :, None, :, :2], dim=-1)  # (B, N, M, T)
+    weight = observed[:, :, None].float()
+    mean = (distance * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
+    return mean.argmin(dim=-1)
+
+
+def imitation_loss(
+    trajectories: torch.Tensor,
+    scores: torch.Tensor,
+    truth: torch.Tensor,
+    observed: torch.Tensor,
+    mask_unobserved: bool = True,
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """One level's Gaussian NLL of the best mode plus the score cross-entropy.
+
+    :param trajectories: ``(B, N, M, T, 4)`` (mu_x, mu_y, log_sigma_x, log_sigma_y), ego frame.
+    :param scores: ``(B, N, M)`` mode logits. :param truth: ``(B, N, T, >=2)``. :param observed: ``(B, N, T)``.
+    :return: the loss and the ``(B, N)`` best modes.
+    """
+    b, n = trajectories.shape[:2]
+    if not mask_unobserved:  # GameFormer-Planner: unobserved predictions are zeroed and still averaged
+        trajectories = trajectories * observed[:, :, None, :, None].to(trajectories.dtype)
+    best = best_modes(trajectories, truth, observed)
+    chosen = trajectories[torch.arange(b)[:, None], torch.arange(n)[None, :], best]  # (B, N, T, 4)
+    log_sigma = chosen[..., 2:4].clamp(*LOG_SIGMA_RANGE)
+    error = (truth[..., :2] - chosen[..., :2]) / torch.exp(log_sigma)
+    nll = log_sigma.sum(-1) + 0.5 * error.square().sum(-1)  # (B, N, T)
+    agent_observed = observed.any(-1)  # (B, N)
+    ce = F.cross_entropy(scores.permute(0, 2, 1), best, label_smoothing=SCORE_LABEL_SMOOTHING, reduction="none")
+    if mask_unobserved:
+        weight = observed.float()
+        gaussian = (nll * weight).sum() / weight.sum().clamp(min=1.0)
+        score = (ce * agent_observed).sum() / agent_observed.sum().clamp(min=1)
+    else:
+        gaussian = nll.mean()
+        score = (ce * truth[:, :, 0, 0].ne(0)).mean()
+    return gaussian + score, best
+
+
+def planning_loss(plan: torch.Tensor, ego_future: torch.Tensor) -> torch.Tensor:
+    """Smooth-L1 of the ``(B, T, 3)`` plan against the logged ``(B, T, 3)`` ego future, plus its final state."""
+    return F.smooth_l1_loss(plan, ego_future) + F.smooth_l1_loss(plan[:, -1], ego_future[:, -1])
+
+
+def gameformer_loss(
+    outputs: Dict[str, torch.Tensor],
+    plan: torch.Tensor,
+    ego_future: torch.Tensor,
+    neighbor_future: torch.Tensor,
+    mask_unobserved: bool = True,
+) -> Tuple[LossTerms, torch.Tensor]:
+    """Sum over game levels of :func:`imitation_loss` plus :func:`planning_loss`.
+
+    :param outputs: the decoder outputs (``level_{k}_interactions`` / ``level_{k}_scores``, ``N = 1 + neighbours``).
+    :param neighbor_future: ``(B, >= N - 1, T, 3)``; rows beyond the decoded neighbours are ignored.
+    :return: the loss terms and the last level's ``(B, N)`` best modes.
+    """
+    levels = sorted(int(k.split("_")[1]) for k in outputs if k.startswith("level_") and k.endswith("_interactions"))
+    if not levels:
+        raise ValueError("the outputs hold no level_{k}_interactions")
+    n = outputs[f"level_{levels[0]}_interactions"].shape[1]
+    truth = torch.cat([ego_future[:, None], neighbor_future[:, : n - 1]], dim=1)  # (B, N, T, 3)
+    observed = observed_mask(truth)
+    observed[:, 0] = True  # the ego's logged future is always there (it may stand at its own origin)
+    per_level = []
+    best = None
+    for k in levels:
+        loss, best = imitation_loss(
+            outputs[f"level_{k}_interactions"], outputs[f"level_{k}_scores"], truth, observed, mask_unobserved
+        )
+        per_level.append(loss)
+    imitation = torch.stack(per_level).sum()
+    planning = planning_loss(plan, ego_future)
+    return LossTerms(imitation + planning, imitation, planning, tuple(per_level)), best

@@ -1,0 +1,198 @@
+"""Training: targets in the ego frame, the sample files, GameFormer's loss, and a training run that learns."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from nuplan_te_planner.cli import main
+from nuplan_te_planner.features import INPUT_NAMES, GameFormerFeatures
+from nuplan_te_planner.model import load_gameformer
+from nuplan_te_planner.scenarios.families import generate
+from nuplan_te_planner.training import (
+    FILE_KEYS,
+    SampleSet,
+    TrainConfig,
+    evaluate,
+    future_targets,
+    gameformer_loss,
+    imitation_loss,
+    synth14_sample_steps,
+    synth14_samples,
+    train,
+    write_samples,
+)
+
+
+def _features(tokens):
+    index = np.full(20, -1)
+    index[: len(tokens)] = np.arange(len(tokens))
+    return GameFormerFeatures({}, index, tuple(tokens))
+
+
+def test_targets_are_in_the_ego_frame_and_matched_by_token():
+    anchor = np.array([10.0, 5.0, np.pi / 2])  # facing +y
+    ego_future = np.tile([10.0, 7.0, np.pi / 2], (80, 1))  # 2 m ahead
+    tokens = ["a", "b", "c"]
+    pose = np.zeros((80, 3, 3))
+    pose[:, 0] = [9.0, 5.0, np.pi]  # a: 1 m to the ego's left, facing -x
+    pose[:, 1] = [10.0, 4.0, 0.0]  # b: 1 m behind
+    observed = np.ones((80, 3), dtype=bool)
+    observed[40:, 1] = False  # b leaves after 4 s
+    out = future_targets(_features(["b", "a"]), anchor, ego_future, tokens, pose, observed)
+    np.testing.assert_allclose(out["ego_agent_future"][0], [2.0, 0.0, 0.0], atol=1e-6)
+    nb = out["neighbor_agents_future"]
+    assert nb.shape == (20, 80, 3) and nb.dtype == np.float32
+    np.testing.assert_allclose(nb[0, 0], [-1.0, 0.0, -np.pi / 2], atol=1e-6)  # row 0 is track "b"
+    np.testing.assert_allclose(nb[1, 0], [0.0, 1.0, np.pi / 2], atol=1e-6)  # row 1 is track "a", on the left
+    assert np.all(nb[0, 40:] == 0) and np.all(nb[2:] == 0)
+
+
+def test_targets_refuse_a_short_future():
+    with pytest.raises(ValueError, match="ego_future_pose"):
+        future_targets(_features([]), np.zeros(3), np.zeros((79, 3)), [], np.zeros((80, 0, 3)), np.zeros((80, 0)))
+
+
+def test_synth14_samples_follow_the_log():
+    scenario = generate("following_lane_with_lead", 1000)
+    steps = synth14_sample_steps(scenario, stride=40)
+    assert steps[0] == 20 and steps[-1] + 80 < len(scenario.time_s)
+    samples = synth14_samples(scenario, steps)
+    assert len(samples) == len(steps)
+    for step, sample in zip(steps, samples):
+        anchor = scenario.ego.pose[step]
+        final = sample.arrays["ego_agent_future"][-1]
+        c, s = np.cos(anchor[2]), np.sin(anchor[2])
+        recovered = anchor[:2] + np.array([c * final[0] - s * final[1], s * final[0] + c * final[1]])
+        np.testing.assert_allclose(recovered, scenario.ego.pose[step + 80, :2], atol=1e-3)
+        # a neighbour's first future position is one 0.1 s step from its current one
+        past, future = sample.arrays["neighbor_agents_past"], sample.arrays["neighbor_agents_future"]
+        rows = np.flatnonzero(np.any(past[:, -1, :2] != 0, axis=-1))
+        assert rows.size
+        jump = np.linalg.norm(future[rows, 0, :2] - past[rows, -1, :2], axis=-1)
+        assert np.all(jump < 3.5)  # < 35 m/s
+
+
+def test_sample_files_use_gameformer_planner_keys_and_load_back(tmp_path):
+    scenario = generate("changing_lane", 1000)
+    samples = synth14_samples(scenario, [20, 60])
+    paths = write_samples(samples, str(tmp_path))
+    with np.load(paths[0]) as data:
+        assert set(data.files) == set(FILE_KEYS)
+        assert data["lanes"].shape == (40, 50, 7) and data["neighbor_agents_future"].shape == (20, 80, 3)
+    loaded = SampleSet.from_directory(str(tmp_path), neighbors=10)
+    assert len(loaded) == 2 and loaded.names == sorted(s.name for s in samples)
+    first = loaded[0]
+    np.testing.assert_array_equal(first["map_lanes"].numpy(), samples[0].arrays["map_lanes"])
+    assert first["neighbor_agents_future"].shape == (10, 80, 3)
+
+
+def test_empty_directory_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no training samples"):
+        SampleSet.from_directory(str(tmp_path))
+
+
+def _gmm(best_xy, other_xy, log_sigma=-2.0):
+    """(1, 1, 2, 3, 4): mode 0 at ``other_xy``, mode 1 at ``best_xy``."""
+    traj = torch.zeros(1, 1, 2, 3, 4)
+    traj[0, 0, 0, :, :2] = torch.tensor(other_xy)
+    traj[0, 0, 1, :, :2] = torch.tensor(best_xy)
+    traj[..., 2:] = log_sigma
+    return traj
+
+
+def test_imitation_loss_by_hand():
+    truth = torch.tensor([[[[1.0, 1.0]] * 3]])  # (1, 1, 3, 2)
+    observed = torch.ones(1, 1, 3, dtype=torch.bool)
+    traj = _gmm([1.0, 1.0], [5.0, 5.0])
+    scores = torch.tensor([[[0.0, 0.0]]])
+    loss, best = imitation_loss(traj, scores, truth, observed)
+    assert best.item() == 1
+    # exact mode: NLL = log sigma_x + log sigma_y = -4; CE of equal logits with smoothing = log 2
+    assert loss.item() == pytest.approx(-4.0 + math.log(2.0), abs=1e-5)
+
+
+def test_unobserved_steps_do_not_count():
+    truth = torch.tensor([[[[1.0, 1.0], [2.0, 1.0], [0.0, 0.0]]]])
+    observed = torch.tensor([[[True, True, False]]])
+    scores = torch.zeros(1, 1, 2)
+    a = _gmm([[1.0, 1.0], [2.0, 1.0], [0.0, 0.0]], [[9.0, 9.0]] * 3)
+    b = a.clone()
+    b[0, 0, :, 2, :2] = 50.0  # wild predictions where nothing was observed
+    la, _ = imitation_loss(a, scores, truth, observed)
+    lb, _ = imitation_loss(b, scores, truth, observed)
+    assert la.item() == pytest.approx(lb.item())
+    lc, _ = imitation_loss(b, scores, truth, observed, mask_unobserved=False)  # GameFormer-Planner's averaging
+    assert torch.isfinite(lc)
+
+
+def test_loss_sums_the_levels_and_the_plan():
+    torch.manual_seed(0)
+    outputs = {}
+    for k in range(3):
+        outputs[f"level_{k}_interactions"] = torch.randn(2, 11, 6, 80, 4)
+        outputs[f"level_{k}_scores"] = torch.randn(2, 11, 6)
+    plan, ego_future, neighbors = torch.randn(2, 80, 3), torch.randn(2, 80, 3), torch.randn(2, 20, 80, 3)
+    terms, best = gameformer_loss(outputs, plan, ego_future, neighbors)
+    assert best.shape == (2, 11)
+    assert terms.total.item() == pytest.approx(sum(t.item() for t in terms.per_level) + terms.planning.item(), 1e-5)
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory) -> SampleSet:
+    directory = tmp_path_factory.mktemp("samples")
+    scenario = generate("stopping_with_lead", 1000)
+    write_samples(synth14_samples(scenario, [20, 50, 80, 110]), str(directory))
+    return SampleSet.from_directory(str(directory), neighbors=10)
+
+
+def test_training_learns_and_writes_loadable_checkpoints(tiny_set, tmp_path):
+    config = TrainConfig(epochs=3, batch_size=4, learning_rate=1e-3, lr_milestones=(), seed=0)
+    logs = train(tiny_set, tiny_set, str(tmp_path), config, progress=False)
+    assert [log.epoch for log in logs] == [1, 2, 3]
+    assert logs[-1].valid["loss"] < logs[0].train["loss"]
+    best = min(logs, key=lambda log: log.valid["planner_ade"])
+    after = evaluate(load_gameformer(str(tmp_path / "best.pth")), tiny_set, batch_size=4)
+    assert after["planner_ade"] == pytest.approx(best.valid["planner_ade"], rel=1e-4)
+    with open(tmp_path / "train_log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 3 and {"valid_planner_ade", "train_loss", "lr"} <= set(rows[0])
+
+
+def test_training_from_a_checkpoint_continues(tiny_set, tmp_path):
+    config = TrainConfig(epochs=1, batch_size=4, learning_rate=1e-3, seed=0, max_steps_per_epoch=1)
+    train(tiny_set, None, str(tmp_path / "a"), config, progress=False)
+    start = torch.load(tmp_path / "a" / "epoch_1.pth")
+    init = str(tmp_path / "a" / "epoch_1.pth")
+    train(tiny_set, None, str(tmp_path / "b"), config, init_checkpoint=init, progress=False)
+    after = torch.load(tmp_path / "b" / "epoch_1.pth")
+    assert start.keys() == after.keys()
+    floats = [k for k in start if start[k].is_floating_point()]
+    assert any(not torch.equal(start[k], after[k]) for k in floats)  # the step moved the weights ...
+    assert max((start[k] - after[k]).abs().max().item() for k in floats) < 0.01  # ... by one small step from `init`
+
+
+def test_cli_dataset_and_train(tmp_path, capsys):
+    data, run = str(tmp_path / "data"), str(tmp_path / "run")
+    assert main(["dataset", "--out", data, "--types", "changing_lane", "--seeds", "1000", "1", "--stride", "80"]) == 0
+    assert "3 samples" in capsys.readouterr().out
+    assert sorted(os.listdir(data))[0].startswith("changing_lane_1000_")
+    args = ["train", "--train", data, "--out", run, "--epochs", "1", "--batch-size", "2", "--quiet"]
+    assert main(args) == 0
+    assert os.path.isfile(os.path.join(run, "best.pth")) and "best epoch 1" in capsys.readouterr().out
+    assert main(["train", "--train", str(tmp_path / "nothing"), "--out", run]) == 2
+
+
+def test_inputs_of_a_sample_are_the_planner_features():
+    scenario = generate("changing_lane", 1000)
+    sample = synth14_samples(scenario, [60])[0]
+    from nuplan_te_planner.features import FeatureBuilder
+
+    features = FeatureBuilder().build(scenario.scene(60))
+    for name in INPUT_NAMES:
+        np.testing.assert_array_equal(sample.arrays[name], features.arrays[name])
