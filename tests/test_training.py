@@ -196,3 +196,17 @@ def test_inputs_of_a_sample_are_the_planner_features():
     features = FeatureBuilder().build(scenario.scene(60))
     for name in INPUT_NAMES:
         np.testing.assert_array_equal(sample.arrays[name], features.arrays[name])
+
+
+def test_evaluate_counts_the_gates_agent_decodes(tiny_set):
+    from nuplan_te_planner.model import GameFormer
+
+    torch.manual_seed(0)
+    model = GameFormer().eval()
+    off = evaluate(model, tiny_set, batch_size=4)
+    model.set_thresholds([math.inf, math.inf])  # every neighbour frozen after level 0; the ego is never frozen
+    frozen = evaluate(model, tiny_set, batch_size=4)
+    real_agents = frozen["agent_decodes"] - 2  # level 0 decodes every real agent, levels 1 and 2 only the ego
+    assert real_agents >= 2
+    assert off["agent_decodes"] == pytest.approx(3 * real_agents)
+    assert frozen["planner_ade"] != off["planner_ade"]  # the ego answered different futures of the others

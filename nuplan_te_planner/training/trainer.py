@@ -108,6 +108,8 @@ def _pool(parts: List[Dict[str, float]], losses: List[float], weights: List[int]
         out[name] = total[name] / max(total["planner_n"], 1.0)
     out["predictor_ade"] = total["predictor_ade"] / max(total["predictor_ade_n"], 1.0)
     out["predictor_fde"] = total["predictor_fde"] / max(total["predictor_fde_n"], 1.0)
+    if "agent_decodes" in total:  # evaluation: agent-decodes per scene, all game levels (the gate's work)
+        out["agent_decodes"] = total["agent_decodes"] / max(total["planner_n"], 1.0)
     return {k: round(v, 5) for k, v in out.items()}
 
 
@@ -121,11 +123,12 @@ def _step(model: GameFormer, batch: Dict[str, torch.Tensor], mask_unobserved: bo
         outputs, plan, batch["ego_agent_future"], batch["neighbor_agents_future"], mask_unobserved
     )
     last = outputs[f"level_{model.decoder.levels}_interactions"]
-    return terms, plan, last, best
+    return terms, plan, last, best, outputs
 
 
 def evaluate(model: GameFormer, samples: SampleSet, batch_size: int = 32, mask_unobserved: bool = True):
-    """Loss and motion metrics of ``model`` (eval mode, no gradients, gate as configured) over ``samples``."""
+    """Loss, motion metrics and agent-decodes per scene of ``model`` (eval mode, no gradients, its gate as
+    configured) over ``samples``."""
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -134,8 +137,10 @@ def evaluate(model: GameFormer, samples: SampleSet, batch_size: int = 32, mask_u
         for start in range(0, len(samples), batch_size):
             index = torch.arange(start, min(start + batch_size, len(samples)))
             batch = _batch(samples, index, device)
-            terms, plan, last, best = _step(model, batch, mask_unobserved)
-            parts.append(motion_metrics(plan, last, best, batch["ego_agent_future"], batch["neighbor_agents_future"]))
+            terms, plan, last, best, outputs = _step(model, batch, mask_unobserved)
+            metrics = motion_metrics(plan, last, best, batch["ego_agent_future"], batch["neighbor_agents_future"])
+            metrics["agent_decodes"] = float(outputs["agent_decodes"].sum())
+            parts.append(metrics)
             losses.append(float(terms.total))
             weights.append(len(index))
     model.train(was_training)
@@ -183,7 +188,7 @@ def train(
         for step in range(steps):
             index = order[step * config.batch_size : (step + 1) * config.batch_size]
             batch = _batch(train_set, index, device)
-            terms, plan, last, best = _step(model, batch, config.mask_unobserved)
+            terms, plan, last, best, _ = _step(model, batch, config.mask_unobserved)
             if not torch.isfinite(terms.total):
                 raise ValueError(
                     f"non-finite loss at epoch {epoch} step {step} (samples {[train_set.names[int(i)] for i in index]})"
