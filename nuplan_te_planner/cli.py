@@ -6,6 +6,7 @@ te-planner nuplan --challenge all --planner te_gameformer --out DIR [HYDRA_OVERR
 te-planner crosscheck DIR [--planner NAME]   (our metrics on nuPlan's own simulation logs, next to nuPlan's scores)
 te-planner dataset --out DIR [--seeds 1000 30] [--stride 5]   (Synth14 training samples, GameFormer-Planner's layout)
 te-planner nuplan-dataset --scenario-builder nuplan --scenario-filter F --out DIR [OVERRIDE ...]   (needs the devkit)
+te-planner calibrate --checkpoint C --samples DIR --fractions 0.3 0.3   (TE thresholds for a checkpoint)
 te-planner train --train DIR [--valid DIR] --out DIR [--epochs 20] ...   (GameFormer by imitation; state dicts)
 """
 
@@ -165,6 +166,32 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
+    from nuplan_te_planner.training import SampleSet, calibrate_thresholds, evaluate
+
+    gate = GateConfig(freeze_ego=args.freeze_ego, normalization=args.normalization)
+    model = load_gameformer(args.checkpoint, gate=gate) if args.checkpoint else GameFormer(gate=gate).eval()
+    samples = SampleSet.from_directory(args.samples, neighbors=model.decoder.initial_predictor._agents - 1)
+    result = calibrate_thresholds(model, samples, args.fractions)
+    print(f"thresholds {list(round(t, 4) for t in result.thresholds)} over {len(samples)} samples")
+    for k, (share, count) in enumerate(zip(result.frozen_share, result.candidates), start=1):
+        print(f"  before level {k}: {100 * share:.1f}% of {count} active candidate agents frozen")
+    rows = {"gate off": None, "calibrated": result.thresholds}
+    if args.compare:
+        rows[f"{args.compare}"] = _thresholds(args.compare)
+    print("| gate | agent-decodes per scene | planner ADE m | planner FDE m | predictor ADE m | predictor FDE m |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for name, thresholds in rows.items():
+        model.set_thresholds(thresholds)
+        m = evaluate(model, samples)
+        print(
+            f"| {name} | {m['agent_decodes']:.2f} | {m['planner_ade']:.3f} | {m['planner_fde']:.3f} "
+            f"| {m['predictor_ade']:.3f} | {m['predictor_fde']:.3f} |"
+        )
+    return 0
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="te-planner", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log warnings of every planner step")
@@ -225,6 +252,14 @@ def main(argv: Optional[List[str]] = None) -> int:
     nds.add_argument("--stride", type=int, default=5, help="iterations between samples")
     nds.add_argument("overrides", nargs="*", help="further Hydra overrides, e.g. scenario_builder.data_root=...")
     nds.set_defaults(func=_nuplan_dataset)
+    cal = sub.add_parser("calibrate", help="TE thresholds that freeze a chosen share of agents, for a checkpoint")
+    cal.add_argument("--checkpoint", default=None, help="a GameFormer-Planner state dict (default: random weights)")
+    cal.add_argument("--samples", required=True, help="a directory of sample .npz files (te-planner dataset)")
+    cal.add_argument("--fractions", type=float, nargs="+", required=True, help="share frozen before each level")
+    cal.add_argument("--freeze-ego", action="store_true")
+    cal.add_argument("--normalization", default="step", choices=["step", "displacement", "final"])
+    cal.add_argument("--compare", default=None, help="thresholds to list too, e.g. 30,28")
+    cal.set_defaults(func=_calibrate)
     tr = sub.add_parser("train", help="train GameFormer by imitation (GameFormer-Planner's recipe by default)")
     tr.add_argument("--train", required=True, help="a directory of sample .npz files")
     tr.add_argument("--valid", default=None)

@@ -210,3 +210,38 @@ def test_evaluate_counts_the_gates_agent_decodes(tiny_set):
     assert real_agents >= 2
     assert off["agent_decodes"] == pytest.approx(3 * real_agents)
     assert frozen["planner_ade"] != off["planner_ade"]  # the ego answered different futures of the others
+
+
+def test_calibrated_thresholds_freeze_the_asked_share(tiny_set):
+    from nuplan_te_planner.model import GameFormer, GateConfig
+    from nuplan_te_planner.training import calibrate_thresholds
+
+    torch.manual_seed(0)
+    model = GameFormer(gate=GateConfig(thresholds=(1.0, 2.0), normalization="final")).eval()
+    half = calibrate_thresholds(model, tiny_set, [0.5, 0.5], batch_size=3)
+    assert model.gate.config.thresholds == (1.0, 2.0)  # the model's own gate is left as it was
+    assert half.candidates[0] >= 4 and half.candidates[1] < half.candidates[0]
+    assert all(abs(s - 0.5) <= 0.5 / c + 1e-9 for s, c in zip(half.frozen_share, half.candidates))
+    model.set_gate(GateConfig(thresholds=half.thresholds, normalization="final"))
+    gated = evaluate(model, tiny_set)
+    none = calibrate_thresholds(model, tiny_set, [0.0, 0.0])
+    assert none.thresholds == (-math.inf, -math.inf) and none.frozen_share == (0.0, 0.0)
+    with pytest.raises(ValueError, match="no agent to freeze before level 2"):
+        calibrate_thresholds(model, tiny_set, [1.0, 0.0])  # everyone frozen before level 1
+    everyone = calibrate_thresholds(model, tiny_set, [0.75, 1.0])
+    assert everyone.frozen_share[1] == 1.0
+    model.set_gate(GateConfig(thresholds=everyone.thresholds, normalization="final"))
+    assert evaluate(model, tiny_set)["agent_decodes"] < gated["agent_decodes"]
+    with pytest.raises(ValueError, match="one fraction per"):
+        calibrate_thresholds(model, tiny_set, [0.5])
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        calibrate_thresholds(model, tiny_set, [0.5, 1.5])
+
+
+def test_cli_calibrate(tmp_path, capsys):
+    directory = tmp_path / "samples"
+    scenario = generate("stopping_with_lead", 1000)
+    write_samples(synth14_samples(scenario, [20, 80]), str(directory))
+    assert main(["calibrate", "--samples", str(directory), "--fractions", "0.5", "0.5", "--compare", "30,28"]) == 0
+    out = capsys.readouterr().out
+    assert "thresholds [" in out and "| calibrated |" in out and "| 30,28 |" in out

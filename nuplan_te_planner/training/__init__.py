@@ -4,6 +4,7 @@ Devkit-free. Samples come from Synth14 here (:func:`synth14_samples`) and from n
 :mod:`nuplan_te_planner.devkit.training_data`; both write GameFormer-Planner's processed-data layout.
 """
 
+from nuplan_te_planner.training.calibration import Calibration, calibrate_thresholds
 from nuplan_te_planner.training.loss import LossTerms, gameformer_loss, imitation_loss, planning_loss
 from nuplan_te_planner.training.samples import (
     FILE_KEYS,
@@ -19,6 +20,8 @@ from nuplan_te_planner.training.samples import (
 from nuplan_te_planner.training.trainer import EpochLog, TrainConfig, evaluate, motion_metrics, train
 
 __all__ = [
+    "Calibration",
+    "calibrate_thresholds",
     "FILE_KEYS",
     "TARGET_STEPS",
     "EpochLog",

@@ -1,0 +1,87 @@
+"""Threshold calibration: TE thresholds that freeze a chosen share of the agents, for a given checkpoint.
+
+The paper's thresholds ([30, 28] and so on) belong to the GameFormer checkpoint it was tuned with: TE divides the
+modes' spread by the expected step length, so its scale follows how concentrated a model's modes are (a model trained
+briefly on Synth14 gives level-0 TEs in the tens of thousands). ``te-planner calibrate`` picks the thresholds
+level by level from a sample set: ``T^{k-1}`` is the ``fraction[k-1]`` quantile of the level ``k-1`` TE of the
+agents still active before level ``k`` (neighbours only unless the gate may freeze the ego; the threshold is the
+smallest TE that stays active, in the gate's float32, so the split is exact), given the thresholds already chosen
+for the earlier levels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import List, Sequence, Tuple
+
+import torch
+
+from nuplan_te_planner.features import INPUT_NAMES
+from nuplan_te_planner.model import GameFormer
+from nuplan_te_planner.training.samples import SampleSet
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Chosen thresholds, and per level k >= 1 the share of the candidate agents frozen before it."""
+
+    thresholds: Tuple[float, ...]
+    frozen_share: Tuple[float, ...]
+    candidates: Tuple[int, ...]
+
+
+def _forward(model: GameFormer, samples: SampleSet, batch_size: int) -> List[dict]:
+    outputs = []
+    with torch.no_grad():
+        for start in range(0, len(samples), batch_size):
+            batch = {k: samples.arrays[k][start : start + batch_size] for k in INPUT_NAMES}
+            outputs.append(model(batch)[0])
+    return outputs
+
+
+def calibrate_thresholds(
+    model: GameFormer, samples: SampleSet, fractions: Sequence[float], batch_size: int = 32
+) -> Calibration:
+    """Thresholds ``(T^0, ..., T^{K-1})`` for ``model`` (its other gate settings kept) from ``samples``.
+
+    :param fractions: per level the share in [0, 1] of the still-active candidate agents to freeze.
+    :raises ValueError: on a fraction outside [0, 1], a wrong number of them, or samples without a candidate agent.
+    """
+    levels = model.decoder.levels
+    if len(fractions) != levels:
+        raise ValueError(f"give one fraction per interaction level ({levels}), got {len(fractions)}")
+    if any(not 0.0 <= f <= 1.0 for f in fractions):
+        raise ValueError(f"fractions must lie in [0, 1], got {tuple(fractions)}")
+    original = model.gate.config
+    model.eval()
+    chosen: List[float] = []
+    shares: List[float] = []
+    counts: List[int] = []
+    try:
+        for k in range(1, levels + 1):
+            # earlier levels use the chosen thresholds; this and later ones freeze nobody (-inf)
+            trial = tuple(chosen) + (-math.inf,) * (levels - len(chosen))
+            model.set_gate(replace(original, thresholds=trial))
+            entropies = []
+            for out in _forward(model, samples, batch_size):
+                candidate = out[f"level_{k - 1}_active"].clone()
+                if not original.freeze_ego:
+                    candidate[:, 0] = False
+                entropies.append(out[f"level_{k - 1}_entropy"][candidate])
+            ordered = torch.cat(entropies).sort().values  # in the dtype the gate compares in
+            if ordered.numel() == 0:
+                raise ValueError(f"no agent to freeze before level {k}: the samples hold no active neighbour there")
+            cut = min(max(int(round(float(fractions[k - 1]) * len(ordered))), 0), len(ordered))
+            if cut == 0:
+                threshold = -math.inf
+            elif cut == len(ordered):  # freeze = TE < T: just above the largest
+                threshold = float(torch.nextafter(ordered[-1], ordered.new_tensor(math.inf)))
+            else:  # the first value kept: everything below it is frozen
+                threshold = float(ordered[cut])
+            chosen.append(threshold)
+            shares.append(float((ordered < threshold).double().mean()))
+            counts.append(int(ordered.numel()))
+    finally:
+        model.set_gate(original)
+    return Calibration(tuple(chosen), tuple(shares), tuple(counts))
