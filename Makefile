@@ -31,8 +31,9 @@ demo:
 nuplan:
 	$(if $(CHECKPOINT),TE_GAMEFORMER_CHECKPOINT=$(abspath $(CHECKPOINT))) $(PYTHON) -m nuplan_te_planner.cli nuplan --challenge all --out results/nuplan worker=sequential
 
-# GameFormer trained by imitation on Synth14 (training seeds 1000-1029, validation 900-902; the demo evaluates seed 0),
-# a short CPU recipe (700 steps of 32, about 45 min on 2 cores); writes checkpoints/synth14_gameformer.pth.
+# GameFormer trained by imitation on Synth14 (training seeds 1000-1029, validation 900-902; the demo evaluates seed 0):
+# a short CPU recipe, 700 steps of 32 (about 50 min on 2 cores); writes checkpoints/synth14_gameformer.pth.
+# A demonstration of the pipeline, not a nuPlan-grade model (README, section Training).
 train:
 	$(PYTHON) -m nuplan_te_planner.cli dataset --out results/train_data/train --seeds 1000 30 --stride 5
 	$(PYTHON) -m nuplan_te_planner.cli dataset --out results/train_data/valid --seeds 900 3 --stride 10

@@ -31,7 +31,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from nuplan_te_planner.runner.suite import PlannerSpec, run_suite, runtime_rows, write_results
 
     challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
-    spec = PlannerSpec(args.planner, args.checkpoint, args.thresholds)
+    spec = PlannerSpec(args.planner, args.checkpoint, args.thresholds, args.forecast_mode)
     results = run_suite(
         spec, challenges, args.scenarios_per_type, args.seed, args.types, args.workers, progress=not args.quiet
     )
@@ -206,6 +206,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     sim.add_argument("--workers", type=int, default=2)
     sim.add_argument("--checkpoint", default=None, help="GameFormer-Planner state dict (default: random weights)")
     sim.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0), help="TE gate, e.g. 30,28 or none")
+    sim.add_argument(
+        "--forecast-mode",
+        default="most_likely",
+        help="the agents' futures the scorer checks: most_likely / weighted (the model's) or constant_velocity",
+    )
     sim.add_argument("--out", default="results/synth14")
     sim.add_argument("--quiet", action="store_true")
     sim.set_defaults(func=_simulate)

@@ -72,6 +72,9 @@ def test_caller_mistakes_are_clear_errors(tmp_path, capsys):
         ]
     )
     assert code == 2 and "does not exist" in capsys.readouterr().err
+    args = ["simulate", "--planner", "te_planner", "--forecast-mode", "psychic", "--workers", "1", "--quiet"]
+    assert main([*args, "--out", str(tmp_path)]) == 2
+    assert "forecast_mode must be one of" in capsys.readouterr().err
 
 
 def test_render_draws_frames_and_the_te_plot(tmp_path):

@@ -38,6 +38,7 @@ class PlannerSpec:
     name: str
     checkpoint: Optional[str] = None
     thresholds: Optional[Tuple[float, ...]] = (30.0, 28.0)
+    forecast_mode: str = "most_likely"
 
     def build(self) -> RunnerPlanner:
         if self.name == "expert_replay":
@@ -47,7 +48,8 @@ class PlannerSpec:
         if self.name == "te_planner":
             from nuplan_te_planner.planner import PlannerConfig
 
-            return TEPlannerAdapter.build(self.checkpoint, PlannerConfig(thresholds=self.thresholds))
+            config = PlannerConfig(thresholds=self.thresholds, forecast_mode=self.forecast_mode)
+            return TEPlannerAdapter.build(self.checkpoint, config)
         raise ValueError(f"unknown planner {self.name!r}; known: {PLANNERS}")
 
 
@@ -80,6 +82,10 @@ def run_suite(
     """Every (scenario, challenge) pair; ``workers`` processes (1 runs in this process)."""
     if spec.name not in PLANNERS:
         raise ValueError(f"unknown planner {spec.name!r}; known: {PLANNERS}")
+    if spec.name == "te_planner":  # a bad option fails here, not in every worker
+        from nuplan_te_planner.planner import PlannerConfig
+
+        PlannerConfig(thresholds=spec.thresholds, forecast_mode=spec.forecast_mode)
     if spec.checkpoint and not os.path.isfile(spec.checkpoint):  # fail here, not in every worker
         raise FileNotFoundError(f"checkpoint {spec.checkpoint!r} does not exist (see checkpoints/README.md)")
     names = sorted(FAMILIES) if types is None else list(types)
