@@ -172,7 +172,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 
     gate = GateConfig(freeze_ego=args.freeze_ego, normalization=args.normalization)
     model = load_gameformer(args.checkpoint, gate=gate) if args.checkpoint else GameFormer(gate=gate).eval()
-    samples = SampleSet.from_directory(args.samples, neighbors=model.decoder.initial_predictor._agents - 1)
+    samples = SampleSet.from_directory(args.samples, neighbors=model.neighbors)
     result = calibrate_thresholds(model, samples, args.fractions)
     print(f"thresholds {list(round(t, 4) for t in result.thresholds)} over {len(samples)} samples")
     for k, (share, count) in enumerate(zip(result.frozen_share, result.candidates), start=1):

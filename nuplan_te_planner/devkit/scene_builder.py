@@ -134,7 +134,7 @@ class SceneBuilder:
         buffer_time_s = np.array([s.time_point.time_s for s in ego_states], dtype=np.float64)
         picks = self._time_picks(buffer_time_s)
         ego = self._ego([ego_states[i] for i in picks], buffer_time_s[-1])
-        agents = self._agents([observations[i] for i in picks])
+        agents = self.agents_history([observations[i] for i in picks])
         current = ego_states[-1].rear_axle
         map_context = self.map_context(np.array([current.x, current.y]), traffic_light_data or ())
         return Scene(ego, agents, map_context, self.route_roadblock_ids, iteration=iteration)
@@ -160,7 +160,8 @@ class SceneBuilder:
         return EgoHistory(time_s, pose, velocity, acceleration, steering)
 
     # ------------------------------------------------------------------------------------------------ agents
-    def _agents(self, observations: List[object]) -> AgentsHistory:
+    def agents_history(self, observations: List[object]) -> AgentsHistory:
+        """Per-step ``DetectionsTracks`` -> every tracked object over those steps, by track token (global frame)."""
         steps = len(observations)
         per_step = []
         for observation in observations:

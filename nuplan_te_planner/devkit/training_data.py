@@ -28,7 +28,7 @@ require_devkit()
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario  # noqa: E402
 from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
 
-from nuplan_te_planner.devkit.scene_builder import AGENT_TYPE_OF, SceneBuilder  # noqa: E402
+from nuplan_te_planner.devkit.scene_builder import SceneBuilder  # noqa: E402
 from nuplan_te_planner.devkit.simulation import search_path_override  # noqa: E402
 from nuplan_te_planner.features import FeatureBuilder  # noqa: E402
 from nuplan_te_planner.training.samples import (  # noqa: E402
@@ -44,26 +44,6 @@ logger = logging.getLogger(__name__)
 PAST_HORIZON_S = 2.0
 PAST_SAMPLES = 20
 FUTURE_HORIZON_S = 8.0
-
-
-def _future_arrays(detections: Sequence[object]):
-    """Per-step ``DetectionsTracks`` -> track tokens, ``(T, A, 3)`` box-centre poses and ``(T, A)`` observed."""
-    tokens: dict = {}
-    for detection in detections:
-        for obj in detection.tracked_objects.tracked_objects:
-            if obj.tracked_object_type in AGENT_TYPE_OF and obj.track_token not in tokens:
-                tokens[obj.track_token] = len(tokens)
-    steps = len(detections)
-    pose = np.zeros((steps, len(tokens), 3))
-    observed = np.zeros((steps, len(tokens)), dtype=bool)
-    for t, detection in enumerate(detections):
-        objects = [o for o in detection.tracked_objects.tracked_objects if o.tracked_object_type in AGENT_TYPE_OF]
-        if not objects:
-            continue
-        column = np.array([tokens[o.track_token] for o in objects], dtype=np.int64)
-        pose[t, column] = [[o.center.x, o.center.y, o.center.heading] for o in objects]
-        observed[t, column] = True
-    return tuple(tokens), pose, observed
 
 
 def scenario_samples(
@@ -97,8 +77,10 @@ def scenario_samples(
                 f"states, {TARGET_STEPS} needed"
             )
         ego_pose = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in ego_future])
-        tokens, pose, observed = _future_arrays(detections)
-        targets = future_targets(features, scene.ego.current_pose, ego_pose, tokens, pose, observed)
+        future = scene_builder.agents_history(detections)
+        targets = future_targets(
+            features, scene.ego.current_pose, ego_pose, future.track_tokens, future.pose, future.observed
+        )
         out.append(make_sample(f"{scenario.log_name}_{scenario.token}_{iteration:04d}", features, targets))
     return out
 

@@ -373,6 +373,11 @@ class GameFormer(nn.Module):
         self.planner = NeuralPlanner()
 
     @property
+    def neighbors(self) -> int:
+        """Decoded neighbours (the agents after the ego in the decoder's outputs)."""
+        return self.decoder.initial_predictor._agents - 1
+
+    @property
     def gate(self) -> TrajectoryEntropyGate:
         return self.decoder.gate
 

@@ -31,6 +31,7 @@ import torch
 
 from nuplan_te_planner.features import INPUT_NAMES, FeatureBuilder, GameFormerFeatures
 from nuplan_te_planner.features.gameformer import to_ego_frame, wrap_angle
+from nuplan_te_planner.scenarios.scenario import Scenario
 
 #: Future horizon of the targets: 80 steps of 0.1 s (the model's heads).
 TARGET_STEPS = 80
@@ -116,7 +117,7 @@ def make_sample(
 
 
 def synth14_samples(
-    scenario: object, steps: Iterable[int], builder: Optional[FeatureBuilder] = None
+    scenario: Scenario, steps: Iterable[int], builder: Optional[FeatureBuilder] = None
 ) -> List[TrainingSample]:
     """Samples of a Synth14 :class:`~nuplan_te_planner.scenarios.scenario.Scenario` at the given log steps.
 
@@ -143,7 +144,7 @@ def synth14_samples(
     return out
 
 
-def synth14_sample_steps(scenario: object, stride: int = 5) -> List[int]:
+def synth14_sample_steps(scenario: Scenario, stride: int = 5) -> List[int]:
     """Every ``stride``-th log step with 2 s of past and 8 s of future logged."""
     return list(range(20, len(scenario.time_s) - TARGET_STEPS, stride))
 
