@@ -29,6 +29,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
+from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.control import (
     PACIFICA,
     BicycleConfig,
@@ -231,9 +232,7 @@ def _ego_state(scene: Scene, vehicle: VehicleParameters, bicycle: BicycleConfig)
     yaw_rate = 0.0
     if len(ego.time_s) >= 2:
         step = float(ego.time_s[-1] - ego.time_s[-2])
-        yaw_rate = float(
-            np.arctan2(np.sin(ego.pose[-1, 2] - ego.pose[-2, 2]), np.cos(ego.pose[-1, 2] - ego.pose[-2, 2])) / step
-        )
+        yaw_rate = float(wrap_angle(ego.pose[-1, 2] - ego.pose[-2, 2]) / step)
     if ego.steering_angle is not None and np.isfinite(ego.steering_angle[-1]):
         steering = float(ego.steering_angle[-1])
     elif abs(speed) > 0.5:

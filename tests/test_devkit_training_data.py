@@ -48,7 +48,6 @@ def test_export_writes_files_and_skips_short_scenarios(scenario, tmp_path, caplo
         def get_number_of_iterations(self):
             return scenario.get_number_of_iterations() + 200
 
-    # the logger's own level: an in-process suite run (test_cli) sets the package's loggers to ERROR
     with caplog.at_level(logging.WARNING, logger="nuplan_te_planner.devkit.training_data"):
         summary = export_scenarios([scenario, Short()], str(tmp_path), stride=50)
     assert summary.samples == 3 and summary.scenarios == 2 and summary.skipped == ("short",)

@@ -201,3 +201,19 @@ def test_aggregation_is_nuplans():
     assert table["a"] == (pytest.approx(0.5), 3) and table["b"] == (pytest.approx(0.5), 2) and table["c"][1] == 1
     # types weighted by their scenario counts = the mean over all scenarios
     assert table["final_score"] == (pytest.approx(np.mean([1.0, 0.5, 0.0, 0.0, 1.0, 0.25])), 6)
+
+
+def test_an_in_process_suite_run_leaves_the_process_settings_as_it_found_them():
+    import logging
+
+    import torch
+
+    from nuplan_te_planner.runner.suite import PlannerSpec, run_suite
+
+    package_logger = logging.getLogger("nuplan_te_planner")
+    before = package_logger.level, torch.get_num_threads()
+    results = run_suite(
+        PlannerSpec("idm_follower"), ["open_loop_boxes"], types=["stopping_with_lead"], workers=1, progress=False
+    )
+    assert len(results) == 1
+    assert (package_logger.level, torch.get_num_threads()) == before

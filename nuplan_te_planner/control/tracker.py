@@ -30,6 +30,7 @@ from typing import Tuple
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
+from nuplan_te_planner.angles import principal_value
 from nuplan_te_planner.control.vehicle import PACIFICA, VehicleParameters
 
 
@@ -104,11 +105,6 @@ class Rollout:
     yaw_acceleration_rps2: np.ndarray
 
 
-def _principal_value(angle: np.ndarray) -> np.ndarray:
-    """Angles to [-pi, pi), as nuPlan's ``principal_value`` / ``angle_diff``."""
-    return (angle + np.pi) % (2 * np.pi) - np.pi
-
-
 @lru_cache(maxsize=8)
 def _fit_matrices(num_displacements: int, dt: float, jerk_penalty: float) -> Tuple[np.ndarray, np.ndarray]:
     """``L`` (rows a_k of nuPlan's design matrices) and the velocity fit's solution operator ``K`` with x = K s."""
@@ -157,7 +153,7 @@ def fit_velocity_curvature_profiles(
     velocity = solution[:, :1] + np.concatenate(
         [np.zeros((len(pose), 1)), np.cumsum(acceleration * dt, axis=1)], axis=1
     )
-    heading_change = _principal_value(diff[..., 2])
+    heading_change = principal_value(diff[..., 2])
     # The curvature fit's normal matrix L^T diag(v^2) L from suffix sums of v^2 (L's rows are constant prefixes).
     squared = velocity**2
     suffix = np.cumsum(squared[:, ::-1], axis=1)[:, ::-1]  # (C, M): sum_{k >= i} v_k^2
@@ -245,8 +241,8 @@ def _lateral_command(
     a_times_b_before = inv_l * (alpha * alpha * s1 + alpha * beta * (st1 + s2) + beta * beta * skt1)
     a_times_h_before = np.sum(h * (alpha[:, None] * c1 + beta[:, None] * c2), axis=1)
     free_e = e0 + psi0 * sum_a + delta0 * a_times_b_before + a_times_h_before
-    free_psi = _principal_value(psi0 + delta0 * sum_a * inv_l + h.sum(axis=1))
-    free_delta = _principal_value(delta0)
+    free_psi = principal_value(psi0 + delta0 * sum_a * inv_l + h.sum(axis=1))
+    free_delta = principal_value(delta0)
     gain_e = dt * inv_l * (alpha * alpha * st1 + alpha * beta * (skt1 + st2) + beta * beta * skt2)
     gain_psi = dt * inv_l * (alpha * s1 + beta * s2)
     gain_delta = n * dt
@@ -298,7 +294,7 @@ def simulate_tracking(
         ref = reference[:, min(i, reference.shape[1] - 1)]
         dx, dy = x - ref[:, 0], y - ref[:, 1]
         lateral_error = -dx * np.sin(ref[:, 2]) + dy * np.cos(ref[:, 2])
-        heading_error = _principal_value(heading - ref[:, 2])
+        heading_error = principal_value(heading - ref[:, 2])
         reference_speed = velocity_profile[:, min(i + horizon, last)]
         curvature_window = curvature_profile[rows[:, None], np.minimum(i + window, last)[None, :]]
 
@@ -319,7 +315,7 @@ def simulate_tracking(
         steer_rate = (new_steer_target - steer) / dt
         x = x + speed * np.cos(heading) * dt
         y = y + speed * np.sin(heading) * dt
-        heading = _principal_value(heading + speed * np.tan(steer) / wheel_base * dt)
+        heading = principal_value(heading + speed * np.tan(steer) / wheel_base * dt)
         speed = speed + new_accel * dt
         steer = np.clip(steer + steer_rate * dt, -bicycle.max_steering_angle_rad, bicycle.max_steering_angle_rad)
         new_yaw_rate = speed * np.tan(steer) / wheel_base

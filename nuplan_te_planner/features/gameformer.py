@@ -33,6 +33,7 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 import torch
 
+from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features.layout import INPUT_NAMES, EgoFeature, LaneFeature, NeighborFeature
 from nuplan_te_planner.scene import AgentType, PolylineSet, Scene, TrafficLightStatus
 
@@ -77,11 +78,6 @@ def collate(features: Sequence[GameFormerFeatures], device: str = "cpu") -> Dict
     if not features:
         raise ValueError("collate needs at least one scene")
     return {k: torch.from_numpy(np.stack([f.arrays[k] for f in features])).to(device) for k in INPUT_NAMES}
-
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Angles to (-pi, pi]."""
-    return np.arctan2(np.sin(angle), np.cos(angle))
 
 
 def to_ego_frame(xy: np.ndarray, anchor: np.ndarray) -> np.ndarray:

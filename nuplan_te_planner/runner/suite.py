@@ -102,10 +102,18 @@ def run_suite(
     results: List[ScenarioResult] = []
     threads = max(1, (os.cpu_count() or 1) // max(workers, 1))
     if workers <= 1:
-        _init_worker(spec, threads)
-        for job in jobs:
-            results.append(_task(job))
-            bar.update()
+        import torch
+
+        package_logger = logging.getLogger("nuplan_te_planner")
+        previous = package_logger.level, torch.get_num_threads()
+        try:  # the worker settings, in this process for the run only
+            _init_worker(spec, threads)
+            for job in jobs:
+                results.append(_task(job))
+                bar.update()
+        finally:
+            package_logger.setLevel(previous[0])
+            torch.set_num_threads(previous[1])
     else:
         with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(spec, threads)) as pool:
             for result in pool.map(_task, jobs):

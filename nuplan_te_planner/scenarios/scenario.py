@@ -13,6 +13,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.control import PACIFICA
 from nuplan_te_planner.scenarios.map import ScenarioMap
 from nuplan_te_planner.scenarios.traffic import Actor, IDMParameters, TrafficStates, simulate
@@ -157,7 +158,7 @@ def _ego_log(states: TrafficStates) -> EgoLog:
     speed = states.speed_mps[:, 0]
     steering = np.where(speed > 0.3, np.arctan(PACIFICA.wheel_base_m * yaw_rate / np.maximum(speed, 0.3)), 0.0)
     return EgoLog(
-        pose=np.concatenate([rear[:, :2], np.arctan2(np.sin(heading), np.cos(heading))[:, None]], 1),
+        pose=np.concatenate([rear[:, :2], wrap_angle(heading)[:, None]], 1),
         velocity_body=np.stack([speed, np.zeros_like(speed)], 1),
         acceleration_body=np.stack([states.acceleration_mps2[:, 0], np.zeros_like(speed)], 1),
         steering_angle=steering,

@@ -16,6 +16,7 @@ from typing import List, Optional, Tuple
 import numpy as np
 import shapely
 
+from nuplan_te_planner.angles import principal_value
 from nuplan_te_planner.scene import PolylineSet, Scene, TrafficLightStatus
 from nuplan_te_planner.scoring.geometry import box_corners
 
@@ -55,10 +56,6 @@ def _rings_to_polygons(rings: PolylineSet) -> np.ndarray:
         ring_geoms = shapely.linearrings(subset.points_xy, indices=subset.element_index)
         polygons[usable] = shapely.make_valid(shapely.polygons(ring_geoms))
     return polygons
-
-
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
 
 
 @dataclass(frozen=True)
@@ -187,7 +184,7 @@ class ScoringMap:
         if e == 0:
             return []
         gap = np.linalg.norm(self._end_xy[:, None, :] - self._start_xy[None, :, :], axis=-1)
-        turn = np.abs(_wrap(self._start_heading[None, :] - self._end_heading[:, None]))
+        turn = np.abs(principal_value(self._start_heading[None, :] - self._end_heading[:, None]))
         linked = (gap <= self.config.successor_gap_m) & (turn <= self.config.successor_heading_rad)
         np.fill_diagonal(linked, False)
         return [np.flatnonzero(row) for row in linked]
@@ -288,7 +285,7 @@ class ScoringMap:
         if len(candidates) == 0:
             return None
         heading = self.lane_heading_at(np.repeat(point, len(candidates), 0), candidates)
-        aligned = np.abs(_wrap(heading - pose[2])) <= self.config.start_lane_heading_rad
+        aligned = np.abs(principal_value(heading - pose[2])) <= self.config.start_lane_heading_rad
         candidates = candidates[aligned]
         if len(candidates) == 0:
             return None

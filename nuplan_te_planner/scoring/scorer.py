@@ -41,6 +41,7 @@ import numpy as np
 import shapely
 from scipy.signal import savgol_filter
 
+from nuplan_te_planner.angles import principal_value
 from nuplan_te_planner.control import PACIFICA, Rollout, VehicleParameters
 from nuplan_te_planner.scene import AgentType
 from nuplan_te_planner.scoring.forecasts import AgentForecasts
@@ -366,7 +367,7 @@ class CandidateScorer:
                 ri, li = np.nonzero(inside[need])
                 point_rows = need[ri]
                 lane_heading = scoring_map.lane_heading_at(center[point_rows, k], li)
-                misalign = np.abs((lane_heading - heading[point_rows, k] + np.pi) % (2 * np.pi) - np.pi)
+                misalign = np.abs(principal_value(lane_heading - heading[point_rows, k]))
                 prev = previous[point_rows]
                 is_successor = (prev >= 0) & succ[np.maximum(prev, 0), li]
                 cost = misalign - 10.0 * is_successor

@@ -29,8 +29,9 @@ from typing import Dict, Iterable, List, Mapping, Optional, Sequence
 import numpy as np
 import torch
 
+from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES, FeatureBuilder, GameFormerFeatures
-from nuplan_te_planner.features.gameformer import to_ego_frame, wrap_angle
+from nuplan_te_planner.features.gameformer import to_ego_frame
 from nuplan_te_planner.scenarios.scenario import Scenario
 
 #: Future horizon of the targets: 80 steps of 0.1 s (the model's heads).
