@@ -156,6 +156,8 @@ def _train(args: argparse.Namespace) -> int:
         encoder_layers=args.encoder_layers,
         decoder_levels=args.decoder_levels,
         max_steps_per_epoch=args.max_steps_per_epoch,
+        control_bound_weight=args.control_bound_weight,
+        zero_init_plan_output=args.zero_init_plan_output,
     )
     train_set = SampleSet.from_directory(args.train, neighbors=config.neighbors)
     valid_set = SampleSet.from_directory(args.valid, neighbors=config.neighbors) if args.valid else None
@@ -279,6 +281,17 @@ def main(argv: Optional[List[str]] = None) -> int:
     tr.add_argument("--seed", type=int, default=3407)
     tr.add_argument("--device", default="cpu")
     tr.add_argument("--init", default=None, help="a state dict to start from")
+    tr.add_argument(
+        "--control-bound-weight",
+        type=float,
+        default=0.0,
+        help="weight of a penalty on plan controls beyond the dynamics layer's clamp (0: GameFormer-Planner's loss)",
+    )
+    tr.add_argument(
+        "--zero-init-plan-output",
+        action="store_true",
+        help="start a fresh model's plan head at zero controls (a constant-velocity plan); ignored with --init",
+    )
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_train)
     args = parser.parse_args(argv)

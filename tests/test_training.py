@@ -18,6 +18,7 @@ from nuplan_te_planner.training import (
     FILE_KEYS,
     SampleSet,
     TrainConfig,
+    control_bound_loss,
     evaluate,
     future_targets,
     gameformer_loss,
@@ -141,6 +142,65 @@ def test_loss_sums_the_levels_and_the_plan():
     terms, best = gameformer_loss(outputs, plan, ego_future, neighbors)
     assert best.shape == (2, 11)
     assert terms.total.item() == pytest.approx(sum(t.item() for t in terms.per_level) + terms.planning.item(), 1e-5)
+
+
+def test_control_bound_penalty_is_zero_inside_the_clamp_and_pulls_outside_values_back():
+    inside = torch.tensor([[[5.0, 0.5], [-4.0, -0.2]]])
+    assert control_bound_loss(inside).item() == 0.0
+    outside = torch.tensor([[[7.5, 0.0], [0.0, -1.0]]], requires_grad=True)  # 0.5 and 1.0 bounds beyond
+    loss = control_bound_loss(outside)
+    assert loss.item() == pytest.approx((0.5 + 1.0) / 2)  # excess in units of the bound, mean over steps
+    loss.backward()
+    assert outside.grad[0, 0, 0] > 0 and outside.grad[0, 1, 1] < 0  # descent moves both back towards the bounds
+    assert outside.grad[0, 0, 1] == 0 and outside.grad[0, 1, 0] == 0
+
+
+def test_loss_adds_the_control_penalty_only_when_asked():
+    torch.manual_seed(0)
+    outputs = {"level_0_interactions": torch.randn(2, 11, 6, 80, 4), "level_0_scores": torch.randn(2, 11, 6)}
+    plan, ego_future, neighbors = torch.randn(2, 80, 3), torch.randn(2, 80, 3), torch.randn(2, 20, 80, 3)
+    plain, _ = gameformer_loss(outputs, plan, ego_future, neighbors)
+    with pytest.raises(ValueError, match="plan_controls"):
+        gameformer_loss(outputs, plan, ego_future, neighbors, control_bound_weight=1.0)
+    outputs["plan_controls"] = torch.full((2, 80, 2), 1.0)  # curvature 1.0: one bound beyond
+    penalised, _ = gameformer_loss(outputs, plan, ego_future, neighbors, control_bound_weight=2.0)
+    assert penalised.control_bound.item() == pytest.approx(1.0)
+    assert penalised.total.item() == pytest.approx(plain.total.item() + 2.0, 1e-5)
+
+
+def test_model_reports_the_raw_plan_controls_it_rolled_out(tiny_set):
+    from nuplan_te_planner.model import GameFormer
+
+    torch.manual_seed(0)
+    model = GameFormer().eval()
+    batch = {k: tiny_set.arrays[k][:2] for k in INPUT_NAMES}
+    with torch.no_grad():
+        outputs, plan = model(batch)
+        replay = model.planner.dynamics_layer(outputs["plan_controls"], model.encoder(batch)["actors"][:, 0, -1])
+    assert outputs["plan_controls"].shape == (2, 80, 2)
+    torch.testing.assert_close(plan, replay, rtol=0, atol=0)
+    metrics = evaluate(model, tiny_set, batch_size=4)
+    assert 0.0 <= metrics["plan_clamped"] <= 1.0
+
+
+def test_zero_initialised_plan_head_starts_at_constant_velocity_and_learns(tiny_set, tmp_path):
+    from nuplan_te_planner.model import GameFormer
+    from nuplan_te_planner.training.trainer import zero_plan_output
+
+    torch.manual_seed(0)
+    model = GameFormer().eval()
+    zero_plan_output(model)
+    batch = {k: tiny_set.arrays[k][:2] for k in INPUT_NAMES}
+    with torch.no_grad():
+        _, plan = model(batch)
+    speed = torch.hypot(batch["ego_agent_past"][:, -1, 3], batch["ego_agent_past"][:, -1, 4])  # ego frame, heading 0
+    t = torch.arange(1, 81) * 0.1
+    torch.testing.assert_close(plan[..., 0], speed[:, None] * t, rtol=1e-5, atol=1e-4)
+    assert plan[..., 1:].abs().max() == 0  # straight on along the current heading
+    config = TrainConfig(epochs=1, batch_size=4, learning_rate=1e-3, seed=0, zero_init_plan_output=True)
+    train(tiny_set, None, str(tmp_path), config, progress=False)
+    state = torch.load(tmp_path / "epoch_1.pth")
+    assert state["planner.plan_decoder.3.weight"].abs().max() > 0  # the zeroed layer learns
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,10 @@ neighbours (ego + 10 decoded), 40 lanes, 3 crosswalks and 5 route lanes:
 * ``half frozen``: T^0 = the median level-0 TE of the decoded neighbours, T^1 = -inf, so that half of them are frozen
   after level 0 (the figure the project's issue asks for).
 
-It prints the median forward time over ``--runs`` runs after warm-up, the 90th percentile, FLOPs per forward
-(``torch.utils.flop_counter``, whole model and decoder only), the agent-decodes per scene, and ratios against gate off.
+It prints the median forward time over ``--runs`` runs after warm-up (the three settings timed round-robin, one call
+of each per round, so that drift of the host's speed does not favour one of them), the 90th percentile, FLOPs per
+forward (``torch.utils.flop_counter``, whole model and decoder only), the agent-decodes per scene, and ratios against
+gate off.
 Weights are random (``torch.manual_seed(0)``) unless ``--checkpoint`` is given: FLOPs and time do not depend on the
 weights, only on who is frozen.
 """
@@ -21,7 +23,7 @@ import statistics
 import time
 from dataclasses import dataclass
 from functools import partial
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -47,16 +49,22 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_ms(fn: Callable[[], object], device: torch.device, warmup: int, runs: int) -> List[float]:
-    for _ in range(warmup):
-        fn()
-    _sync(device)
-    samples = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        fn()
-        _sync(device)
-        samples.append((time.perf_counter() - start) * 1000.0)
+def time_interleaved(
+    cases: Dict[str, Tuple[Callable[[], object], Callable[[], object]]], device: torch.device, warmup: int, runs: int
+) -> Dict[str, List[float]]:
+    """Wall times [ms] of several ``name -> (prepare, fn)`` cases, taken round-robin: run ``r`` times every case once
+    (``prepare`` untimed, then ``fn`` timed), so that a host getting slower or faster during the benchmark shifts
+    every case alike and the ratios between them stay fair. ``warmup`` untimed rounds first."""
+    samples: Dict[str, List[float]] = {name: [] for name in cases}
+    for round_index in range(warmup + runs):
+        for name, (prepare, fn) in cases.items():
+            prepare()
+            _sync(device)
+            start = time.perf_counter()
+            fn()
+            _sync(device)
+            if round_index >= warmup:
+                samples[name].append((time.perf_counter() - start) * 1000.0)
     return samples
 
 
@@ -88,15 +96,27 @@ def bench_device(model: GameFormer, device: torch.device, batches: List[int], wa
             "gate [30, 28]": GateConfig(thresholds=(30.0, 28.0)),
             "half frozen": GateConfig(thresholds=(half_frozen_threshold(model, inputs), -float("inf"))),
         }
+        forward = partial(model, inputs)
+        measured = {}
         for name, gate in settings.items():
             model.set_gate(gate)
             with torch.inference_mode():
                 out, _ = model(inputs)
                 encoded = model.encoder(inputs)
-                forward = partial(model, inputs)
-                total = flops(forward)
-                decoder = flops(partial(model.decoder, encoded))
-                samples = time_ms(forward, device, warmup, runs)
+                measured[name] = (
+                    flops(forward),
+                    flops(partial(model.decoder, encoded)),
+                    float(out["agent_decodes"].float().mean().item()),
+                )
+        with torch.inference_mode():
+            times = time_interleaved(
+                {name: (partial(model.set_gate, gate), forward) for name, gate in settings.items()},
+                device,
+                warmup,
+                runs,
+            )
+        for name, (total, decoder, decodes) in measured.items():
+            samples = times[name]
             rows.append(
                 Row(
                     device=device.type,
@@ -106,7 +126,7 @@ def bench_device(model: GameFormer, device: torch.device, batches: List[int], wa
                     p90_ms=sorted(samples)[max(0, int(0.9 * len(samples)) - 1)],
                     gflops=total / 1e9 / batch,
                     decoder_gflops=decoder / 1e9 / batch,
-                    decodes_per_scene=float(out["agent_decodes"].float().mean().item()),
+                    decodes_per_scene=decodes,
                 )
             )
     model.set_gate(None)

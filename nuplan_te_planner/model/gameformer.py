@@ -311,9 +311,18 @@ class Decoder(nn.Module):
         outputs[f"level_{k}_active"] = active
 
 
+#: Bounds the planner head's dynamics layer clamps its controls to (GameFormer-Planner's ``dynamics_layer``).
+MAX_PLAN_ACCELERATION_MPS2 = 5.0
+#: Curvature bound [1/m] (GameFormer-Planner calls it a steering limit in rad; it multiplies the speed into a yaw rate).
+MAX_PLAN_CURVATURE_PER_M = 0.5
+
+
 class NeuralPlanner(nn.Module):
     """Planner head: ego content fused with the route, decoded into 80 (acceleration, curvature) controls, rolled out
-    with a unicycle model into an ego-frame ``(B, 80, 3)`` plan (x, y, heading)."""
+    with a unicycle model into an ego-frame ``(B, 80, 3)`` plan (x, y, heading).
+
+    :meth:`controls` gives the raw controls (before the dynamics layer clamps them), :meth:`forward` the plan.
+    """
 
     def __init__(self) -> None:
         super().__init__()
@@ -326,9 +335,11 @@ class NeuralPlanner(nn.Module):
 
     @staticmethod
     def dynamics_layer(controls: torch.Tensor, initial_state: torch.Tensor) -> torch.Tensor:
+        """``(B, T, 2)`` controls (acceleration [m/s^2], curvature [1/m]) from the ``(B, >=5)`` initial state
+        (x, y, heading, vx, vy; ego frame) -> ``(B, T, 3)`` plan."""
         dt = FUTURE_DT_S
-        max_a = 5.0  # [m/s^2]
-        max_d = 0.5  # [rad] (applied as curvature x speed)
+        max_a = MAX_PLAN_ACCELERATION_MPS2
+        max_d = MAX_PLAN_CURVATURE_PER_M
         vel_init = torch.hypot(initial_state[..., 3], initial_state[..., 4])
         vel = vel_init[:, None] + torch.cumsum(controls[..., 0].clamp(-max_a, max_a) * dt, dim=-1)
         vel = torch.clamp(vel, min=0)
@@ -339,15 +350,18 @@ class NeuralPlanner(nn.Module):
         y = initial_state[:, None, 1] + torch.cumsum(vel * torch.sin(yaw) * dt, dim=-1)
         return torch.stack((x, y, yaw), dim=-1)
 
-    def forward(
-        self, env_encoding: torch.Tensor, route_lanes: torch.Tensor, initial_state: torch.Tensor
-    ) -> torch.Tensor:
+    def controls(self, env_encoding: torch.Tensor, route_lanes: torch.Tensor) -> torch.Tensor:
+        """The ego's ``(B, M, D)`` last-level content and the route -> raw ``(B, 80, 2)`` controls (unclamped)."""
         route_encoding, mask = self.route_encoder(route_lanes)
         mask[:, 0] = False
         route_encoding = self.route_fusion(env_encoding, route_encoding, route_encoding, mask)
         env_route_encoding = torch.cat([env_encoding, route_encoding], dim=-1).amax(dim=1)  # max over modes
-        control = self.plan_decoder(env_route_encoding).reshape(-1, self._future_len, 2)
-        return self.dynamics_layer(control, initial_state)
+        return self.plan_decoder(env_route_encoding).reshape(-1, self._future_len, 2)
+
+    def forward(
+        self, env_encoding: torch.Tensor, route_lanes: torch.Tensor, initial_state: torch.Tensor
+    ) -> torch.Tensor:
+        return self.dynamics_layer(self.controls(env_encoding, route_lanes), initial_state)
 
 
 class GameFormer(nn.Module):
@@ -355,7 +369,8 @@ class GameFormer(nn.Module):
 
     ``forward(inputs)`` takes the feature dict (see :mod:`nuplan_te_planner.features`) and returns
     ``(decoder_outputs, ego_plan)`` as GameFormer-Planner does; ``decoder_outputs`` holds the extra keys listed in
-    :class:`Decoder`.
+    :class:`Decoder` and ``plan_controls``, the planner head's raw ``(B, 80, 2)`` (acceleration [m/s^2], curvature
+    [1/m]) before the dynamics layer clamps them (for a training penalty on controls beyond the clamp).
     """
 
     def __init__(
@@ -393,5 +408,6 @@ class GameFormer(nn.Module):
         encoder_outputs = self.encoder(inputs)
         initial_state = encoder_outputs["actors"][:, 0, -1]
         decoder_outputs, env_encoding = self.decoder(encoder_outputs)
-        ego_plan = self.planner(env_encoding, encoder_outputs["route_lanes"], initial_state)
-        return decoder_outputs, ego_plan
+        controls = self.planner.controls(env_encoding, encoder_outputs["route_lanes"])
+        decoder_outputs["plan_controls"] = controls
+        return decoder_outputs, self.planner.dynamics_layer(controls, initial_state)

@@ -5,7 +5,13 @@ Devkit-free. Samples come from Synth14 here (:func:`synth14_samples`) and from n
 """
 
 from nuplan_te_planner.training.calibration import Calibration, calibrate_thresholds
-from nuplan_te_planner.training.loss import LossTerms, gameformer_loss, imitation_loss, planning_loss
+from nuplan_te_planner.training.loss import (
+    LossTerms,
+    control_bound_loss,
+    gameformer_loss,
+    imitation_loss,
+    planning_loss,
+)
 from nuplan_te_planner.training.samples import (
     FILE_KEYS,
     TARGET_STEPS,
@@ -22,6 +28,7 @@ from nuplan_te_planner.training.trainer import EpochLog, TrainConfig, evaluate, 
 __all__ = [
     "Calibration",
     "calibrate_thresholds",
+    "control_bound_loss",
     "FILE_KEYS",
     "TARGET_STEPS",
     "EpochLog",

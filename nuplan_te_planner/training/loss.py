@@ -10,6 +10,12 @@ One deliberate difference: GameFormer-Planner averages the Gaussian term over ev
 and steps with no logged future (their predictions are zeroed, but the log-sigma terms still count). Here unobserved
 (agent, step) pairs are left out of every term (``mask_unobserved=True``, default); ``False`` reproduces the original
 averaging, for comparing with checkpoints trained by GameFormer-Planner's script.
+
+An optional addition (``control_bound_weight``, 0 = off, GameFormer-Planner's objective): the planner head's dynamics
+layer clamps its (acceleration, curvature) outputs to [-5, 5] m/s^2 and [-0.5, 0.5] 1/m, and no gradient flows through
+a clamped output, so an output pushed beyond its bound stays there. :func:`control_bound_loss` (the mean excess of the
+raw controls beyond the bounds, each divided by its bound) pulls such outputs back to where the planning loss reaches
+them; it is zero for any controls within the bounds, so it leaves the optimum of the original objective unchanged.
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ from typing import Dict, Tuple
 
 import torch
 import torch.nn.functional as F
+
+from nuplan_te_planner.model.gameformer import MAX_PLAN_ACCELERATION_MPS2, MAX_PLAN_CURVATURE_PER_M
 
 LOG_SIGMA_RANGE = (-2.0, 2.0)
 SCORE_LABEL_SMOOTHING = 0.2
@@ -32,6 +40,7 @@ class LossTerms:
     imitation: torch.Tensor
     planning: torch.Tensor
     per_level: Tuple[torch.Tensor, ...]
+    control_bound: torch.Tensor
 
 
 def observed_mask(futures: torch.Tensor) -> torch.Tensor:
@@ -85,16 +94,26 @@ def planning_loss(plan: torch.Tensor, ego_future: torch.Tensor) -> torch.Tensor:
     return F.smooth_l1_loss(plan, ego_future) + F.smooth_l1_loss(plan[:, -1], ego_future[:, -1])
 
 
+def control_bound_loss(controls: torch.Tensor) -> torch.Tensor:
+    """Mean excess of raw ``(B, T, 2)`` (acceleration [m/s^2], curvature [1/m]) controls beyond the dynamics layer's
+    bounds, each in units of its bound: ``mean(relu(|a| / a_max - 1) + relu(|kappa| / kappa_max - 1))``."""
+    bounds = controls.new_tensor([MAX_PLAN_ACCELERATION_MPS2, MAX_PLAN_CURVATURE_PER_M])
+    return F.relu(controls.abs() / bounds - 1.0).sum(-1).mean()
+
+
 def gameformer_loss(
     outputs: Dict[str, torch.Tensor],
     plan: torch.Tensor,
     ego_future: torch.Tensor,
     neighbor_future: torch.Tensor,
     mask_unobserved: bool = True,
+    control_bound_weight: float = 0.0,
 ) -> Tuple[LossTerms, torch.Tensor]:
-    """Sum over game levels of :func:`imitation_loss` plus :func:`planning_loss`.
+    """Sum over game levels of :func:`imitation_loss` plus :func:`planning_loss`, plus ``control_bound_weight`` times
+    :func:`control_bound_loss` of ``outputs["plan_controls"]``.
 
-    :param outputs: the decoder outputs (``level_{k}_interactions`` / ``level_{k}_scores``, ``N = 1 + neighbours``).
+    :param outputs: the decoder outputs (``level_{k}_interactions`` / ``level_{k}_scores``, ``N = 1 + neighbours``;
+        ``plan_controls`` when ``control_bound_weight`` > 0).
     :param neighbor_future: ``(B, >= N - 1, T, 3)``; rows beyond the decoded neighbours are ignored.
     :return: the loss terms and the last level's ``(B, N)`` best modes.
     """
@@ -114,4 +133,11 @@ def gameformer_loss(
         per_level.append(loss)
     imitation = torch.stack(per_level).sum()
     planning = planning_loss(plan, ego_future)
-    return LossTerms(imitation + planning, imitation, planning, tuple(per_level)), best
+    total = imitation + planning
+    control_bound = plan.new_zeros(())
+    if control_bound_weight:
+        if "plan_controls" not in outputs:
+            raise ValueError("control_bound_weight > 0 needs the model's raw plan_controls among the outputs")
+        control_bound = control_bound_loss(outputs["plan_controls"])
+        total = total + control_bound_weight * control_bound
+    return LossTerms(total, imitation, planning, tuple(per_level), control_bound), best

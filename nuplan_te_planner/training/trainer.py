@@ -22,8 +22,10 @@ from typing import Dict, List, Optional, Sequence
 import torch
 from torch import nn
 
+from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.model import GameFormer, load_gameformer
+from nuplan_te_planner.model.gameformer import MAX_PLAN_ACCELERATION_MPS2, MAX_PLAN_CURVATURE_PER_M
 from nuplan_te_planner.training.loss import gameformer_loss, observed_mask
 from nuplan_te_planner.training.samples import SampleSet
 
@@ -47,6 +49,8 @@ class TrainConfig:
     decoder_levels: int = 2
     neighbors: int = 10
     mask_unobserved: bool = True
+    control_bound_weight: float = 0.0  # weight of the penalty on plan controls beyond their clamp (0: as the original)
+    zero_init_plan_output: bool = False  # fresh models: plan head's last layer zero, i.e. start at constant velocity
     max_steps_per_epoch: Optional[int] = None  # cap (smoke runs); None = the whole training set each epoch
 
 
@@ -65,8 +69,14 @@ class EpochLog:
         return out
 
 
-def _wrap(angle: torch.Tensor) -> torch.Tensor:
-    return torch.atan2(torch.sin(angle), torch.cos(angle))
+def zero_plan_output(model: GameFormer) -> None:
+    """Zero the planner head's last layer, so that its controls start at 0: constant speed along the current heading
+    (a constant-velocity plan) instead of random (acceleration, curvature) sequences. The layer still learns (its
+    weights get gradients at once, the layers below from the first step on)."""
+    output_layer = model.planner.plan_decoder[-1]
+    with torch.no_grad():
+        output_layer.weight.zero_()
+        output_layer.bias.zero_()
 
 
 def motion_metrics(
@@ -75,20 +85,22 @@ def motion_metrics(
     best: torch.Tensor,
     ego_future: torch.Tensor,
     neighbor_future: torch.Tensor,
+    controls: Optional[torch.Tensor] = None,
 ) -> Dict[str, float]:
-    """Planner ADE/FDE/AHE/FHE of ``plan (B, T, 3)``; predictor ADE/FDE of the neighbours' best modes.
+    """Planner ADE/FDE/AHE/FHE of ``plan (B, T, 3)``; predictor ADE/FDE of the neighbours' best modes; with the raw
+    ``(B, T, 2)`` plan ``controls``, ``plan_clamped``: the share of control values beyond the dynamics layer's clamp.
 
     Sums and counts, so that batches can be pooled: the values are totals, ``*_n`` the counts.
     """
     plan_error = torch.linalg.norm(plan[..., :2] - ego_future[..., :2], dim=-1)  # (B, T)
-    heading_error = _wrap(plan[..., 2] - ego_future[..., 2]).abs()
+    heading_error = wrap_angle(plan[..., 2] - ego_future[..., 2]).abs()
     b, n = best.shape
     chosen = last_level[torch.arange(b)[:, None], torch.arange(n)[None, :], best][:, 1:, :, :2]  # (B, N-1, T, 2)
     truth = neighbor_future[:, : n - 1]
     observed = observed_mask(truth)
     error = torch.linalg.norm(chosen - truth[..., :2], dim=-1)
     final = observed[..., -1]
-    return {
+    out = {
         "planner_ade": float(plan_error.mean(-1).sum()),
         "planner_fde": float(plan_error[:, -1].sum()),
         "planner_ahe": float(heading_error.mean(-1).sum()),
@@ -99,6 +111,11 @@ def motion_metrics(
         "predictor_fde": float((error[..., -1] * final).sum()),
         "predictor_fde_n": float(final.sum()),
     }
+    if controls is not None:
+        bounds = controls.new_tensor([MAX_PLAN_ACCELERATION_MPS2, MAX_PLAN_CURVATURE_PER_M])
+        out["plan_clamped"] = float((controls.abs() > bounds).sum())
+        out["plan_clamped_n"] = float(controls.numel())
+    return out
 
 
 def _pool(parts: List[Dict[str, float]], losses: List[float], weights: List[int]) -> Dict[str, float]:
@@ -108,6 +125,8 @@ def _pool(parts: List[Dict[str, float]], losses: List[float], weights: List[int]
         out[name] = total[name] / max(total["planner_n"], 1.0)
     out["predictor_ade"] = total["predictor_ade"] / max(total["predictor_ade_n"], 1.0)
     out["predictor_fde"] = total["predictor_fde"] / max(total["predictor_fde_n"], 1.0)
+    if "plan_clamped" in total:
+        out["plan_clamped"] = total["plan_clamped"] / max(total["plan_clamped_n"], 1.0)
     if "agent_decodes" in total:  # evaluation: agent-decodes per scene, all game levels (the gate's work)
         out["agent_decodes"] = total["agent_decodes"] / max(total["planner_n"], 1.0)
     return {k: round(v, 5) for k, v in out.items()}
@@ -117,16 +136,27 @@ def _batch(samples: SampleSet, index: torch.Tensor, device: torch.device) -> Dic
     return {k: v[index].to(device) for k, v in samples.arrays.items()}
 
 
-def _step(model: GameFormer, batch: Dict[str, torch.Tensor], mask_unobserved: bool):
+def _step(model: GameFormer, batch: Dict[str, torch.Tensor], mask_unobserved: bool, control_bound_weight: float):
     outputs, plan = model({k: batch[k] for k in INPUT_NAMES})
     terms, best = gameformer_loss(
-        outputs, plan, batch["ego_agent_future"], batch["neighbor_agents_future"], mask_unobserved
+        outputs,
+        plan,
+        batch["ego_agent_future"],
+        batch["neighbor_agents_future"],
+        mask_unobserved,
+        control_bound_weight,
     )
     last = outputs[f"level_{model.decoder.levels}_interactions"]
     return terms, plan, last, best, outputs
 
 
-def evaluate(model: GameFormer, samples: SampleSet, batch_size: int = 32, mask_unobserved: bool = True):
+def evaluate(
+    model: GameFormer,
+    samples: SampleSet,
+    batch_size: int = 32,
+    mask_unobserved: bool = True,
+    control_bound_weight: float = 0.0,
+):
     """Loss, motion metrics and agent-decodes per scene of ``model`` (eval mode, no gradients, its gate as
     configured) over ``samples``."""
     device = next(model.parameters()).device
@@ -137,8 +167,15 @@ def evaluate(model: GameFormer, samples: SampleSet, batch_size: int = 32, mask_u
         for start in range(0, len(samples), batch_size):
             index = torch.arange(start, min(start + batch_size, len(samples)))
             batch = _batch(samples, index, device)
-            terms, plan, last, best, outputs = _step(model, batch, mask_unobserved)
-            metrics = motion_metrics(plan, last, best, batch["ego_agent_future"], batch["neighbor_agents_future"])
+            terms, plan, last, best, outputs = _step(model, batch, mask_unobserved, control_bound_weight)
+            metrics = motion_metrics(
+                plan,
+                last,
+                best,
+                batch["ego_agent_future"],
+                batch["neighbor_agents_future"],
+                outputs["plan_controls"],
+            )
             metrics["agent_decodes"] = float(outputs["agent_decodes"].sum())
             parts.append(metrics)
             losses.append(float(terms.total))
@@ -169,6 +206,8 @@ def train(
         model = load_gameformer(init_checkpoint, device=device)
     else:
         model = GameFormer(config.encoder_layers, config.decoder_levels, neighbors=config.neighbors).to(device)
+        if config.zero_init_plan_output:
+            zero_plan_output(model)
     model.set_gate(None)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
@@ -188,7 +227,7 @@ def train(
         for step in range(steps):
             index = order[step * config.batch_size : (step + 1) * config.batch_size]
             batch = _batch(train_set, index, device)
-            terms, plan, last, best, _ = _step(model, batch, config.mask_unobserved)
+            terms, plan, last, best, outputs = _step(model, batch, config.mask_unobserved, config.control_bound_weight)
             if not torch.isfinite(terms.total):
                 raise ValueError(
                     f"non-finite loss at epoch {epoch} step {step} (samples {[train_set.names[int(i)] for i in index]})"
@@ -200,7 +239,12 @@ def train(
             with torch.no_grad():
                 parts.append(
                     motion_metrics(
-                        plan.detach(), last.detach(), best, batch["ego_agent_future"], batch["neighbor_agents_future"]
+                        plan.detach(),
+                        last.detach(),
+                        best,
+                        batch["ego_agent_future"],
+                        batch["neighbor_agents_future"],
+                        outputs["plan_controls"].detach(),
                     )
                 )
             losses.append(float(terms.total.detach()))
@@ -209,7 +253,9 @@ def train(
                 print(f"epoch {epoch} step {step + 1}/{steps} loss {sum(losses[-20:]) / 20:.4f}", flush=True)
         log = EpochLog(epoch, optimizer.param_groups[0]["lr"], 0.0, train=_pool(parts, losses, weights))
         if valid_set is not None and len(valid_set):
-            log.valid = evaluate(model, valid_set, config.batch_size, config.mask_unobserved)
+            log.valid = evaluate(
+                model, valid_set, config.batch_size, config.mask_unobserved, config.control_bound_weight
+            )
         scheduler.step()
         log.seconds = time.perf_counter() - start_time
         logs.append(log)
