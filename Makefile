@@ -32,11 +32,12 @@ nuplan:
 	$(if $(CHECKPOINT),TE_GAMEFORMER_CHECKPOINT=$(abspath $(CHECKPOINT))) $(PYTHON) -m nuplan_te_planner.cli nuplan --challenge all --out results/nuplan worker=sequential
 
 # GameFormer trained by imitation on Synth14 (training seeds 1000-1029, validation 900-902; the demo evaluates seed 0):
-# a short CPU recipe, 700 steps of 32 (about 50 min on 2 cores); writes checkpoints/synth14_gameformer.pth.
+# a short CPU recipe, 700 steps of 32 (about 60 min on 2 cores); writes checkpoints/synth14_gameformer.pth.
 # A demonstration of the pipeline, not a nuPlan-grade model (README, section Training).
 train:
 	$(PYTHON) -m nuplan_te_planner.cli dataset --out results/train_data/train --seeds 1000 30 --stride 5
 	$(PYTHON) -m nuplan_te_planner.cli dataset --out results/train_data/valid --seeds 900 3 --stride 10
 	$(PYTHON) -m nuplan_te_planner.cli train --train results/train_data/train --valid results/train_data/valid \
-		--out results/train_synth14 --epochs 7 --max-steps-per-epoch 100 --lr 3e-4 --lr-milestones 4 6
+		--out results/train_synth14 --epochs 7 --max-steps-per-epoch 100 --lr 3e-4 --lr-milestones 4 6 \
+		--zero-init-plan-output --control-bound-weight 1.0
 	cp results/train_synth14/best.pth checkpoints/synth14_gameformer.pth
