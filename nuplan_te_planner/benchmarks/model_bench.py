@@ -52,9 +52,9 @@ def _sync(device: torch.device) -> None:
 def time_interleaved(
     cases: Dict[str, Tuple[Callable[[], object], Callable[[], object]]], device: torch.device, warmup: int, runs: int
 ) -> Dict[str, List[float]]:
-    """Wall times [ms] of several ``name -> (prepare, fn)`` cases, taken round-robin: run ``r`` times every case once
+    """Wall times [ms] of several ``name -> (prepare, fn)`` cases, taken round-robin: each round runs every case once
     (``prepare`` untimed, then ``fn`` timed), so that a host getting slower or faster during the benchmark shifts
-    every case alike and the ratios between them stay fair. ``warmup`` untimed rounds first."""
+    every case alike and the ratios between them stay fair. ``warmup`` untimed rounds, then ``runs`` timed ones."""
     samples: Dict[str, List[float]] = {name: [] for name in cases}
     for round_index in range(warmup + runs):
         for name, (prepare, fn) in cases.items():

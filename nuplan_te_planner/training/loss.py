@@ -94,11 +94,16 @@ def planning_loss(plan: torch.Tensor, ego_future: torch.Tensor) -> torch.Tensor:
     return F.smooth_l1_loss(plan, ego_future) + F.smooth_l1_loss(plan[:, -1], ego_future[:, -1])
 
 
+def control_excess(controls: torch.Tensor) -> torch.Tensor:
+    """Raw ``(B, T, 2)`` (acceleration [m/s^2], curvature [1/m]) controls -> ``|u| / bound - 1`` per value: positive
+    where the dynamics layer clamps the value."""
+    return controls.abs() / controls.new_tensor([MAX_PLAN_ACCELERATION_MPS2, MAX_PLAN_CURVATURE_PER_M]) - 1.0
+
+
 def control_bound_loss(controls: torch.Tensor) -> torch.Tensor:
-    """Mean excess of raw ``(B, T, 2)`` (acceleration [m/s^2], curvature [1/m]) controls beyond the dynamics layer's
-    bounds, each in units of its bound: ``mean(relu(|a| / a_max - 1) + relu(|kappa| / kappa_max - 1))``."""
-    bounds = controls.new_tensor([MAX_PLAN_ACCELERATION_MPS2, MAX_PLAN_CURVATURE_PER_M])
-    return F.relu(controls.abs() / bounds - 1.0).sum(-1).mean()
+    """Mean excess of raw ``(B, T, 2)`` controls beyond the dynamics layer's bounds, each in units of its bound:
+    ``mean(relu(|a| / a_max - 1) + relu(|kappa| / kappa_max - 1))``."""
+    return F.relu(control_excess(controls)).sum(-1).mean()
 
 
 def gameformer_loss(

@@ -25,8 +25,7 @@ from torch import nn
 from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.model import GameFormer, load_gameformer
-from nuplan_te_planner.model.gameformer import MAX_PLAN_ACCELERATION_MPS2, MAX_PLAN_CURVATURE_PER_M
-from nuplan_te_planner.training.loss import gameformer_loss, observed_mask
+from nuplan_te_planner.training.loss import control_excess, gameformer_loss, observed_mask
 from nuplan_te_planner.training.samples import SampleSet
 
 logger = logging.getLogger(__name__)
@@ -112,8 +111,7 @@ def motion_metrics(
         "predictor_fde_n": float(final.sum()),
     }
     if controls is not None:
-        bounds = controls.new_tensor([MAX_PLAN_ACCELERATION_MPS2, MAX_PLAN_CURVATURE_PER_M])
-        out["plan_clamped"] = float((controls.abs() > bounds).sum())
+        out["plan_clamped"] = float((control_excess(controls) > 0).sum())
         out["plan_clamped_n"] = float(controls.numel())
     return out
 
