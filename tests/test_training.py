@@ -203,6 +203,19 @@ def test_zero_initialised_plan_head_starts_at_constant_velocity_and_learns(tiny_
     assert state["planner.plan_decoder.3.weight"].abs().max() > 0  # the zeroed layer learns
 
 
+def test_fine_tuning_keeps_the_checkpoints_plan_head_and_says_so(tiny_set, tmp_path, caplog):
+    import logging
+
+    config = TrainConfig(epochs=1, batch_size=4, seed=0, max_steps_per_epoch=1)
+    train(tiny_set, None, str(tmp_path / "a"), config, progress=False)
+    init = str(tmp_path / "a" / "epoch_1.pth")
+    zero = TrainConfig(epochs=1, batch_size=4, seed=0, max_steps_per_epoch=1, zero_init_plan_output=True)
+    with caplog.at_level(logging.WARNING, logger="nuplan_te_planner.training.trainer"):
+        train(tiny_set, None, str(tmp_path / "b"), zero, init_checkpoint=init, progress=False)
+    assert "ignored when fine-tuning" in caplog.text
+    assert torch.load(tmp_path / "b" / "epoch_1.pth")["planner.plan_decoder.3.weight"].abs().max() > 0
+
+
 @pytest.fixture(scope="module")
 def tiny_set(tmp_path_factory) -> SampleSet:
     directory = tmp_path_factory.mktemp("samples")

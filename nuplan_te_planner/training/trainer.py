@@ -202,6 +202,8 @@ def train(
     device = torch.device(config.device)
     if init_checkpoint:
         model = load_gameformer(init_checkpoint, device=device)
+        if config.zero_init_plan_output:
+            logger.warning("zero_init_plan_output is for fresh models: ignored when fine-tuning %s", init_checkpoint)
     else:
         model = GameFormer(config.encoder_layers, config.decoder_levels, neighbors=config.neighbors).to(device)
         if config.zero_init_plan_output:
