@@ -146,3 +146,37 @@ def test_threshold_count_must_match_the_levels(model):
     assert model.gate.config.thresholds == (30.0, 28.0) and model.gate.config.enabled
     model.set_thresholds(None)
     assert not model.gate.config.enabled
+
+
+@pytest.mark.parametrize("freeze_ego", [False, True])
+def test_the_batched_gated_decoder_equals_an_agent_by_agent_decoding(model, freeze_ego):
+    """The oracle does each agent's decode in its own call (GameFormer-Planner's order of work, no packing), with the
+    same gate: freezing at both levels must give the same outputs, who-is-active and decode counts."""
+    from nuplan_te_planner.benchmarks.per_agent_loop import forward_per_agent
+
+    batch = random_inputs(batch=3, neighbors=(20, 6, 0), seed=13)
+    ungated, _ = run(model, batch)
+    valid = ungated["agent_valid"]
+    gate = GateConfig(
+        thresholds=(
+            ungated["level_0_entropy"][valid].quantile(0.4).item(),
+            ungated["level_1_entropy"][valid].quantile(0.6).item(),
+        ),
+        freeze_ego=freeze_ego,
+    )
+    batched, plan = run(model, batch, gate)
+    model.set_gate(gate)
+    try:
+        with torch.no_grad():
+            looped, looped_plan = forward_per_agent(model, batch)
+    finally:
+        model.set_gate(None)
+    assert 0 < int((valid & ~batched["level_2_active"]).sum()) < int(valid.sum()) - 1  # some frozen, some not
+    for k in LEVELS:
+        assert torch.equal(batched[f"level_{k}_active"], looped[f"level_{k}_active"])
+        torch.testing.assert_close(
+            batched[f"level_{k}_interactions"], looped[f"level_{k}_interactions"], atol=1e-4, rtol=1e-5
+        )
+        torch.testing.assert_close(batched[f"level_{k}_scores"], looped[f"level_{k}_scores"], atol=1e-5, rtol=1e-5)
+    assert torch.equal(batched["agent_decodes"], looped["agent_decodes"])
+    torch.testing.assert_close(plan, looped_plan, atol=1e-5, rtol=1e-5)

@@ -8,6 +8,10 @@ neighbours (ego + 10 decoded), 40 lanes, 3 crosswalks and 5 route lanes:
 * ``half frozen``: T^0 = the median level-0 TE of the decoded neighbours, T^1 = -inf, so that half of them are frozen
   after level 0 (the figure the project's issue asks for).
 
+The same three settings also run through :mod:`~nuplan_te_planner.benchmarks.per_agent_loop` (GameFormer-Planner's
+order of work: one call per agent, each recomputing the level's shared work) at the batch sizes of
+``--per-agent-loop-batches`` (default 1), so that the gate's savings can be read for both structures.
+
 It prints the median forward time over ``--runs`` runs after warm-up (the three settings timed round-robin, one call
 of each per round, so that drift of the host's speed does not favour one of them), the 90th percentile, FLOPs per
 forward (``torch.utils.flop_counter``, whole model and decoder only), the agent-decodes per scene, and ratios against
@@ -29,13 +33,18 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from nuplan_te_planner.benchmarks.inputs import random_inputs
+from nuplan_te_planner.benchmarks.per_agent_loop import decode_per_agent, forward_per_agent
 from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
+
+BATCHED = "batched"
+PER_AGENT_LOOP = "per-agent loop"
 
 
 @dataclass
 class Row:
     device: str
     batch: int
+    decoder: str  # BATCHED (this package's GameFormer) or PER_AGENT_LOOP
     setting: str
     median_ms: float
     p90_ms: float
@@ -86,7 +95,9 @@ def half_frozen_threshold(model: GameFormer, inputs: Dict[str, torch.Tensor]) ->
     return float(torch.quantile(out["level_0_entropy"][neighbours].double(), 0.5).item())
 
 
-def bench_device(model: GameFormer, device: torch.device, batches: List[int], warmup: int, runs: int) -> List[Row]:
+def bench_device(
+    model: GameFormer, device: torch.device, batches: List[int], loop_batches: List[int], warmup: int, runs: int
+) -> List[Row]:
     model = model.to(device)
     rows: List[Row] = []
     for batch in batches:
@@ -96,31 +107,37 @@ def bench_device(model: GameFormer, device: torch.device, batches: List[int], wa
             "gate [30, 28]": GateConfig(thresholds=(30.0, 28.0)),
             "half frozen": GateConfig(thresholds=(half_frozen_threshold(model, inputs), -float("inf"))),
         }
-        forward = partial(model, inputs)
-        measured = {}
-        for name, gate in settings.items():
-            model.set_gate(gate)
-            with torch.inference_mode():
-                out, _ = model(inputs)
-                encoded = model.encoder(inputs)
-                measured[name] = (
-                    flops(forward),
-                    flops(partial(model.decoder, encoded)),
-                    float(out["agent_decodes"].float().mean().item()),
-                )
-        with torch.inference_mode():
-            times = time_interleaved(
-                {name: (partial(model.set_gate, gate), forward) for name, gate in settings.items()},
-                device,
-                warmup,
-                runs,
+        decoders: Dict[str, Tuple[Callable[[], object], Callable[[Dict[str, torch.Tensor]], object]]] = {
+            BATCHED: (partial(model, inputs), model.decoder)
+        }
+        if batch in loop_batches:
+            decoders[PER_AGENT_LOOP] = (
+                partial(forward_per_agent, model, inputs),
+                partial(decode_per_agent, model.decoder),
             )
-        for name, (total, decoder, decodes) in measured.items():
-            samples = times[name]
+        measured = {}
+        cases = {}
+        for implementation, (forward, decode) in decoders.items():
+            for name, gate in settings.items():
+                model.set_gate(gate)
+                with torch.inference_mode():
+                    out, _ = forward()
+                    encoded = model.encoder(inputs)
+                    measured[implementation, name] = (
+                        flops(forward),
+                        flops(partial(decode, encoded)),
+                        float(out["agent_decodes"].float().mean().item()),
+                    )
+                cases[implementation, name] = (partial(model.set_gate, gate), forward)
+        with torch.inference_mode():
+            times = time_interleaved(cases, device, warmup, runs)
+        for (implementation, name), (total, decoder, decodes) in measured.items():
+            samples = times[implementation, name]
             rows.append(
                 Row(
                     device=device.type,
                     batch=batch,
+                    decoder=implementation,
                     setting=name,
                     median_ms=statistics.median(samples),
                     p90_ms=sorted(samples)[max(0, int(0.9 * len(samples)) - 1)],
@@ -135,26 +152,36 @@ def bench_device(model: GameFormer, device: torch.device, batches: List[int], wa
 
 def print_table(rows: List[Row]) -> None:
     header = (
-        f"{'device':6} {'batch':>5} {'setting':14} {'median ms':>10} {'p90 ms':>8} {'GFLOPs/scene':>12} "
-        f"{'dec GFLOPs':>10} {'decodes':>7} {'time x':>7} {'dec FLOPs x':>11}"
+        f"{'device':6} {'batch':>5} {'decoder':14} {'setting':14} {'median ms':>10} {'p90 ms':>8} "
+        f"{'GFLOPs/scene':>12} {'dec GFLOPs':>10} {'decodes':>7} {'time x':>7} {'dec FLOPs x':>11}"
     )
     print(header)
     print("-" * len(header))
-    base = {(r.device, r.batch): r for r in rows if r.setting == "gate off"}
+    base = {(r.device, r.batch, r.decoder): r for r in rows if r.setting == "gate off"}
     for r in rows:
-        b = base[(r.device, r.batch)]
+        b = base[(r.device, r.batch, r.decoder)]
         print(
-            f"{r.device:6} {r.batch:5d} {r.setting:14} {r.median_ms:10.2f} {r.p90_ms:8.2f} {r.gflops:12.3f} "
-            f"{r.decoder_gflops:10.3f} {r.decodes_per_scene:7.1f} {r.median_ms / b.median_ms:7.2f} "
+            f"{r.device:6} {r.batch:5d} {r.decoder:14} {r.setting:14} {r.median_ms:10.2f} {r.p90_ms:8.2f} "
+            f"{r.gflops:12.3f} {r.decoder_gflops:10.3f} {r.decodes_per_scene:7.1f} {r.median_ms / b.median_ms:7.2f} "
             f"{r.decoder_gflops / b.decoder_gflops:11.2f}"
         )
-    print("\nratios are against 'gate off' on the same device and batch (x < 1: cheaper)")
-    for (device, batch), b in base.items():
-        half = next(r for r in rows if r.device == device and r.batch == batch and r.setting == "half frozen")
-        print(
-            f"{device} batch {batch}: half frozen saves {100 * (1 - half.decoder_gflops / b.decoder_gflops):.1f}% "
-            f"of the decoder FLOPs and {100 * (1 - half.median_ms / b.median_ms):.1f}% of the forward time"
+    print("\nratios are against 'gate off' with the same device, batch and decoder (x < 1: cheaper)")
+    for (device, batch, decoder), b in base.items():
+        half = next(
+            r for r in rows if (r.device, r.batch, r.decoder) == (device, batch, decoder) and r.setting == "half frozen"
         )
+        print(
+            f"{device} batch {batch} {decoder}: half frozen saves "
+            f"{100 * (1 - half.decoder_gflops / b.decoder_gflops):.1f}% of the decoder FLOPs and "
+            f"{100 * (1 - half.median_ms / b.median_ms):.1f}% of the forward time"
+        )
+    for (device, batch, decoder), b in base.items():
+        if decoder == PER_AGENT_LOOP:
+            batched = base[(device, batch, BATCHED)]
+            print(
+                f"{device} batch {batch}: the batched ungated forward takes {batched.median_ms / b.median_ms:.2f}x "
+                f"the per-agent loop's time and {batched.decoder_gflops / b.decoder_gflops:.2f}x its decoder FLOPs"
+            )
 
 
 def main(argv: Optional[List[str]] = None) -> None:
@@ -162,6 +189,13 @@ def main(argv: Optional[List[str]] = None) -> None:
     parser.add_argument("--runs", type=int, default=50)
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16])
+    parser.add_argument(
+        "--per-agent-loop-batches",
+        type=int,
+        nargs="*",
+        default=[1],
+        help="batch sizes that also run the per-agent-loop decoder (none: skip it)",
+    )
     parser.add_argument("--checkpoint", default=None, help="a GameFormer-Planner state dict (default: random weights)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     args = parser.parse_args(argv)
@@ -176,7 +210,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     )
     rows: List[Row] = []
     for device in devices:
-        rows += bench_device(model, device, args.batches, args.warmup, args.runs)
+        rows += bench_device(model, device, args.batches, args.per_agent_loop_batches, args.warmup, args.runs)
     print_table(rows)
 
 
