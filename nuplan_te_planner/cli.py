@@ -31,7 +31,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from nuplan_te_planner.runner.suite import PlannerSpec, run_suite, runtime_rows, write_results
 
     challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
-    spec = PlannerSpec(args.planner, args.checkpoint, args.thresholds, args.forecast_mode)
+    spec = PlannerSpec(args.planner, args.checkpoint, args.thresholds, args.forecast_mode, args.hybrid_horizon)
     results = run_suite(
         spec, challenges, args.scenarios_per_type, args.seed, args.types, args.workers, progress=not args.quiet
     )
@@ -212,6 +212,13 @@ def main(argv: Optional[List[str]] = None) -> int:
         "--forecast-mode",
         default="most_likely",
         help="the agents' futures the scorer checks: most_likely / weighted (the model's) or constant_velocity",
+    )
+    sim.add_argument(
+        "--hybrid-horizon",
+        type=float,
+        default=None,
+        metavar="S",
+        help="PDM-Hybrid's output: the scored winner up to S seconds, the planner head's plan after (default: off)",
     )
     sim.add_argument("--out", default="results/synth14")
     sim.add_argument("--quiet", action="store_true")

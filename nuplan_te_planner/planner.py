@@ -16,6 +16,12 @@
 6. **Safety**: PDM-Closed's emergency stop (the winner has an at-fault collision within ``emergency_time_s`` while
    the ego is at most ``emergency_max_speed_mps``) and a stopping fallback when no candidate scores above
    ``min_total_score`` (both logged). A trajectory that is not finite is never returned.
+7. **Hybrid output** (``hybrid_horizon_s``, off by default): PDM-Hybrid's split of the returned trajectory, the
+   scored winner up to the horizon and the planner head's plan after it, so that the open-loop metrics (which read
+   the trajectory at 3, 5 and 8 s) see the learned plan. The closed loop still mostly drives the winner: the LQR
+   tracker follows the first second, but it fits its reference speed and curvature to the whole trajectory
+   (regularised least squares, as nuPlan's), so a tail far from the winner moves that fit too. Stops are never
+   split.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from nuplan_te_planner.control import (
 )
 from nuplan_te_planner.features import FeatureBuilder, FeatureConfig
 from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
+from nuplan_te_planner.model.modules import FUTURE_DT_S, FUTURE_STEPS
 from nuplan_te_planner.scene import AgentsHistory, Scene
 from nuplan_te_planner.scoring import (
     FORECAST_MODES,
@@ -70,12 +77,16 @@ class PlannerConfig:
     :param entropy_normalization: TE normaliser used by the gate.
     :param candidate_sources: subset of :data:`CANDIDATE_SOURCES`.
     :param forecast_mode: one of :data:`nuplan_te_planner.scoring.FORECAST_MODES`.
-    :param trajectory_horizon_s: length of the returned trajectory (nuPlan's rules ask for >= 8 s).
+    :param trajectory_horizon_s: length of the returned trajectory: nuPlan's rules ask for >= 8 s, GameFormer's
+        candidates last 8 s.
     :param dt_s: step of the returned trajectory and of the controller.
     :param emergency_time_s: emergency stop when the winner collides at fault within this time ...
     :param emergency_max_speed_mps: ... and the ego is not faster than this.
     :param braking_deceleration_mps2: deceleration of the emergency and fallback stops (nuPlan's comfort bound).
     :param min_total_score: a winner at or below this total triggers the stopping fallback.
+    :param hybrid_horizon_s: PDM-Hybrid's correction horizon [s]: the returned trajectory is the scored winner up to
+        this time and the planner head's plan after it. None (default): the winner throughout. At least the LQR
+        tracker's look-ahead (1 s), so that the reference the tracker steers towards is the winner's.
     :param device: torch device of the model.
     """
 
@@ -90,6 +101,7 @@ class PlannerConfig:
     emergency_max_speed_mps: float = 5.0
     braking_deceleration_mps2: float = 4.05
     min_total_score: float = 1e-6
+    hybrid_horizon_s: Optional[float] = None
     device: str = "cpu"
     features: FeatureConfig = field(default_factory=FeatureConfig)
     scorer: ScorerConfig = field(default_factory=ScorerConfig)
@@ -109,12 +121,25 @@ class PlannerConfig:
             object.__setattr__(self, "thresholds", tuple(float(t) for t in self.thresholds))
         if self.forecast_mode not in FORECAST_MODES:
             raise ValueError(f"forecast_mode must be one of {FORECAST_MODES}, got {self.forecast_mode!r}")
+        model_horizon_s = FUTURE_STEPS * FUTURE_DT_S
         if self.trajectory_horizon_s < 8.0:
             raise ValueError("nuPlan requires trajectories of at least 8 s")
+        if self.trajectory_horizon_s > model_horizon_s + 1e-9:
+            raise ValueError(
+                f"trajectory_horizon_s cannot exceed the model's {model_horizon_s:g} s: GameFormer's modes and plan "
+                f"are the candidates, got {self.trajectory_horizon_s}"
+            )
         if abs(self.dt_s - self.lqr.discretization_time_s) > 1e-9:
             raise ValueError("dt_s must equal the LQR tracker's discretization time")
         if self.scorer.horizon_s > self.trajectory_horizon_s:
             raise ValueError("the scoring horizon cannot exceed the trajectory horizon")
+        if self.hybrid_horizon_s is not None:
+            tracked_s = self.lqr.tracking_horizon * self.lqr.discretization_time_s
+            if not tracked_s <= self.hybrid_horizon_s < self.trajectory_horizon_s:
+                raise ValueError(
+                    f"hybrid_horizon_s must lie in [{tracked_s:g}, {self.trajectory_horizon_s:g}) s (from the LQR "
+                    f"tracker's horizon to the trajectory's end), got {self.hybrid_horizon_s}"
+                )
 
     @property
     def gate(self) -> GateConfig:
@@ -153,6 +178,26 @@ class PlannedTrajectory:
     def is_finite(self) -> bool:
         return all(np.isfinite(a).all() for a in (self.time_s, self.pose, self.speed_mps, self.acceleration_mps2))
 
+    def switched_to(self, other: PlannedTrajectory, after_index: int) -> PlannedTrajectory:
+        """This trajectory's samples ``0 .. after_index`` followed by ``other``'s from ``after_index + 1`` on (the same
+        time axis), each sample keeping its own trajectory's speed, acceleration and yaw rate (PDM-Hybrid's split:
+        the two parts need not meet)."""
+        if other.time_s.shape != self.time_s.shape or not np.array_equal(other.time_s, self.time_s):
+            raise ValueError("both trajectories must share one time axis")
+        k = after_index + 1
+        return PlannedTrajectory(
+            self.time_s.copy(),
+            *(
+                np.concatenate([a[:k], b[k:]])
+                for a, b in (
+                    (self.pose, other.pose),
+                    (self.speed_mps, other.speed_mps),
+                    (self.acceleration_mps2, other.acceleration_mps2),
+                    (self.yaw_rate_rps, other.yaw_rate_rps),
+                )
+            ),
+        )
+
 
 @dataclass
 class PlanReport:
@@ -169,6 +214,7 @@ class PlanReport:
     :param reasons: what was logged (fallbacks, dropped agents, map gaps).
     :param candidate_poses: ``(C, 81, 3)`` the candidates (rear axle, global frame), for inspection and pictures.
     :param forecast_tokens: / :param forecast_pose: ``(A, M, T + 1, 3)`` the agents' futures the scorer used.
+    :param hybrid_tail: whether the trajectory after ``hybrid_horizon_s`` is the planner head's plan.
     """
 
     decision: str = "fallback_stop"
@@ -185,6 +231,7 @@ class PlanReport:
     candidate_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
     forecast_tokens: Tuple[str, ...] = ()
     forecast_pose: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0, 3)))
+    hybrid_tail: bool = False
 
 
 @dataclass(frozen=True)
@@ -322,11 +369,13 @@ class TEPlanner:
             probability /= probability.sum()
             sources += ["ego_modes"] * len(xy)
             prior.append(probability)
-        if outputs is not None and "planner_plan" in cfg.candidate_sources:
+        plan_pose = None  # the planner head's plan, (steps + 1, 3) rear axle, global frame
+        if outputs is not None:
             plan = outputs["plan"][:steps]
             xy = np.concatenate([anchor[None, :2], _to_global(plan[:, :2], anchor)], 0)
-            heading = np.concatenate([[anchor[2]], plan[:, 2] + anchor[2]])
-            candidates.append(np.concatenate([xy, heading[:, None]], -1)[None])
+            plan_pose = np.concatenate([xy, np.concatenate([[anchor[2]], plan[:, 2] + anchor[2]])[:, None]], -1)
+        if plan_pose is not None and "planner_plan" in cfg.candidate_sources:
+            candidates.append(plan_pose[None])
             sources.append("planner_plan")
             prior.append(np.ones(1))
         if "centerline" in cfg.candidate_sources:
@@ -336,6 +385,11 @@ class TEPlanner:
                 sources += ["centerline"] * len(proposals)
                 prior.append(np.zeros(len(proposals)))
         trajectory = self._choose(scene, ego_state, times, candidates, sources, prior, forecasts, scoring_map, report)
+        if cfg.hybrid_horizon_s is not None and report.decision == "scored" and plan_pose is not None:
+            learned = PlannedTrajectory.from_poses(times, plan_pose, ego_state.speed_mps)
+            if learned.is_finite():
+                trajectory = trajectory.switched_to(learned, int(round(cfg.hybrid_horizon_s / cfg.dt_s)))
+                report.hybrid_tail = True
         t2 = time.perf_counter()
         report.timings_ms["scoring"] = (t2 - t1) * 1000.0
         report.timings_ms["total"] = (t2 - start) * 1000.0

@@ -75,6 +75,8 @@ def test_caller_mistakes_are_clear_errors(tmp_path, capsys):
     args = ["simulate", "--planner", "te_planner", "--forecast-mode", "psychic", "--workers", "1", "--quiet"]
     assert main([*args, "--out", str(tmp_path)]) == 2
     assert "forecast_mode must be one of" in capsys.readouterr().err
+    assert main([*args[:3], "--hybrid-horizon", "0.5", "--workers", "1", "--quiet", "--out", str(tmp_path)]) == 2
+    assert "hybrid_horizon_s must lie in [1, 8)" in capsys.readouterr().err
 
 
 def test_render_draws_frames_and_the_te_plot(tmp_path):

@@ -215,6 +215,12 @@ def test_config_is_validated():
         PlannerConfig(forecast_mode="psychic")
     with pytest.raises(ValueError, match="8 s"):
         PlannerConfig(trajectory_horizon_s=4.0)
+    with pytest.raises(ValueError, match="cannot exceed the model's 8 s"):
+        PlannerConfig(trajectory_horizon_s=9.0)
+    with pytest.raises(ValueError, match=r"hybrid_horizon_s must lie in \[1, 8\)"):
+        PlannerConfig(hybrid_horizon_s=0.5)
+    with pytest.raises(ValueError, match="hybrid_horizon_s"):
+        PlannerConfig(hybrid_horizon_s=8.0)
     with pytest.raises(ValueError, match="model or a checkpoint"):
         TEPlanner()
 
@@ -230,3 +236,27 @@ def test_emergency_stop_before_an_unavoidable_object_at_low_speed(model):
     assert result.trajectory.acceleration_mps2[0] == pytest.approx(-4.05)
     faster = make_scene(ego_speed_mps=8.0, agents=[AgentSpec(40.0, 0.0, 0.0, 0.0, AgentType.STATIC_OBJECT, 0.5, 0.5)])
     assert TEPlanner(model, config=RULES).plan(faster).report.decision == "scored"
+
+
+def test_hybrid_output_is_the_winner_then_the_planner_heads_plan(model):
+    scene = traffic_scene(8, seed=2)
+    plain = TEPlanner(model).plan(scene)
+    hybrid = TEPlanner(model, config=PlannerConfig(hybrid_horizon_s=2.0)).plan(scene)
+    assert plain.report.decision == hybrid.report.decision == "scored"
+    assert hybrid.report.hybrid_tail and not plain.report.hybrid_tail
+    assert plain.report.candidate_sources[plain.report.chosen] != "planner_plan"  # else both parts are the plan
+    assert_safe_trajectory(hybrid, scene)
+    head = slice(0, 21)  # 0 .. 2 s: the scored winner, sample for sample
+    for name in ("pose", "speed_mps", "acceleration_mps2", "yaw_rate_rps"):
+        np.testing.assert_array_equal(getattr(hybrid.trajectory, name)[head], getattr(plain.trajectory, name)[head])
+    plan_pose = hybrid.report.candidate_poses[hybrid.report.candidate_sources.index("planner_plan")]
+    np.testing.assert_array_equal(hybrid.trajectory.pose[21:], plan_pose[21:])  # 2.1 .. 8 s: the planner head's plan
+    assert not np.allclose(hybrid.trajectory.pose[21:], plain.trajectory.pose[21:])
+
+
+def test_hybrid_output_never_splits_a_stop(model):
+    cone = AgentSpec(6.0, 0.0, 0.0, 0.0, AgentType.STATIC_OBJECT, 0.5, 0.5)
+    scene = make_scene(ego_speed_mps=4.0, agents=[cone])
+    result = TEPlanner(model, config=dataclasses.replace(RULES, hybrid_horizon_s=2.0)).plan(scene)
+    assert result.report.decision == "emergency_stop" and not result.report.hybrid_tail
+    assert result.trajectory.speed_mps[-1] == 0.0

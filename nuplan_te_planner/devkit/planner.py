@@ -95,6 +95,8 @@ class TEGameFormerPlanner(AbstractPlanner):
     :param entropy_normalization: ``step`` (the paper's eq. 10), ``displacement`` or ``final`` (its ablation).
     :param candidate_sources: subset of ``ego_modes``, ``planner_plan``, ``centerline``.
     :param forecast_mode: how the scorer turns the agents' modes into forecasts.
+    :param hybrid_horizon_s: PDM-Hybrid's output: the scored winner up to this time [s], the planner head's plan
+        after it (None: the winner throughout; see :class:`PlannerConfig`).
     :param device: torch device; :param torch_threads: intra-op threads (None: torch's default).
     :param query_radius_m: / :param drivable_radius_m: map query radii (see :class:`SceneBuilder`).
     :param seed: torch seed for the random weights when ``checkpoint_path`` is None.
@@ -112,6 +114,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         entropy_normalization: str = "step",
         candidate_sources: Sequence[str] = ("ego_modes", "planner_plan", "centerline"),
         forecast_mode: str = "most_likely",
+        hybrid_horizon_s: Optional[float] = None,
         device: str = "cpu",
         torch_threads: Optional[int] = None,
         query_radius_m: float = 60.0,
@@ -128,6 +131,7 @@ class TEGameFormerPlanner(AbstractPlanner):
             entropy_normalization=str(entropy_normalization),
             candidate_sources=tuple(candidate_sources),
             forecast_mode=str(forecast_mode),
+            hybrid_horizon_s=None if hybrid_horizon_s is None else float(hybrid_horizon_s),
             device=str(device),
             vehicle=vehicle_from_devkit(get_pacifica_parameters()),
         )

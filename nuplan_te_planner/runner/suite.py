@@ -39,6 +39,15 @@ class PlannerSpec:
     checkpoint: Optional[str] = None
     thresholds: Optional[Tuple[float, ...]] = (30.0, 28.0)
     forecast_mode: str = "most_likely"
+    hybrid_horizon_s: Optional[float] = None
+
+    def planner_config(self):
+        """The TE planner's :class:`~nuplan_te_planner.planner.PlannerConfig` (validated on construction)."""
+        from nuplan_te_planner.planner import PlannerConfig
+
+        return PlannerConfig(
+            thresholds=self.thresholds, forecast_mode=self.forecast_mode, hybrid_horizon_s=self.hybrid_horizon_s
+        )
 
     def build(self) -> RunnerPlanner:
         if self.name == "expert_replay":
@@ -46,10 +55,7 @@ class PlannerSpec:
         if self.name == "idm_follower":
             return IDMFollower()
         if self.name == "te_planner":
-            from nuplan_te_planner.planner import PlannerConfig
-
-            config = PlannerConfig(thresholds=self.thresholds, forecast_mode=self.forecast_mode)
-            return TEPlannerAdapter.build(self.checkpoint, config)
+            return TEPlannerAdapter.build(self.checkpoint, self.planner_config())
         raise ValueError(f"unknown planner {self.name!r}; known: {PLANNERS}")
 
 
@@ -83,9 +89,7 @@ def run_suite(
     if spec.name not in PLANNERS:
         raise ValueError(f"unknown planner {spec.name!r}; known: {PLANNERS}")
     if spec.name == "te_planner":  # a bad option fails here, not in every worker
-        from nuplan_te_planner.planner import PlannerConfig
-
-        PlannerConfig(thresholds=spec.thresholds, forecast_mode=spec.forecast_mode)
+        spec.planner_config()
     if spec.checkpoint and not os.path.isfile(spec.checkpoint):  # fail here, not in every worker
         raise FileNotFoundError(f"checkpoint {spec.checkpoint!r} does not exist (see checkpoints/README.md)")
     names = sorted(FAMILIES) if types is None else list(types)
