@@ -31,7 +31,9 @@ def _simulate(args: argparse.Namespace) -> int:
     from nuplan_te_planner.runner.suite import PlannerSpec, run_suite, runtime_rows, write_results
 
     challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
-    spec = PlannerSpec(args.planner, args.checkpoint, args.thresholds, args.forecast_mode, args.hybrid_horizon)
+    spec = PlannerSpec(
+        args.planner, args.checkpoint, args.thresholds, args.forecast_mode, args.hybrid_horizon, args.candidate_sources
+    )
     results = run_suite(
         spec, challenges, args.scenarios_per_type, args.seed, args.types, args.workers, progress=not args.quiet
     )
@@ -219,6 +221,13 @@ def main(argv: Optional[List[str]] = None) -> int:
         default=None,
         metavar="S",
         help="PDM-Hybrid's output: the scored winner up to S seconds, the planner head's plan after (default: off)",
+    )
+    sim.add_argument(
+        "--candidate-sources",
+        nargs="+",
+        default=None,
+        metavar="SOURCE",
+        help="the TE planner's candidates: ego_modes planner_plan centerline (default: all three)",
     )
     sim.add_argument("--out", default="results/synth14")
     sim.add_argument("--quiet", action="store_true")

@@ -77,6 +77,8 @@ def test_caller_mistakes_are_clear_errors(tmp_path, capsys):
     assert "forecast_mode must be one of" in capsys.readouterr().err
     assert main([*args[:3], "--hybrid-horizon", "0.5", "--workers", "1", "--quiet", "--out", str(tmp_path)]) == 2
     assert "hybrid_horizon_s must lie in [1, 8)" in capsys.readouterr().err
+    assert main([*args[:3], "--candidate-sources", "magic", "--workers", "1", "--quiet", "--out", str(tmp_path)]) == 2
+    assert "candidate_sources must be a non-empty subset" in capsys.readouterr().err
 
 
 def test_render_draws_frames_and_the_te_plot(tmp_path):

@@ -40,13 +40,18 @@ class PlannerSpec:
     thresholds: Optional[Tuple[float, ...]] = (30.0, 28.0)
     forecast_mode: str = "most_likely"
     hybrid_horizon_s: Optional[float] = None
+    candidate_sources: Optional[Tuple[str, ...]] = None  # None: PlannerConfig's default (all sources)
 
     def planner_config(self):
         """The TE planner's :class:`~nuplan_te_planner.planner.PlannerConfig` (validated on construction)."""
         from nuplan_te_planner.planner import PlannerConfig
 
+        sources = {} if self.candidate_sources is None else {"candidate_sources": tuple(self.candidate_sources)}
         return PlannerConfig(
-            thresholds=self.thresholds, forecast_mode=self.forecast_mode, hybrid_horizon_s=self.hybrid_horizon_s
+            thresholds=self.thresholds,
+            forecast_mode=self.forecast_mode,
+            hybrid_horizon_s=self.hybrid_horizon_s,
+            **sources,
         )
 
     def build(self) -> RunnerPlanner:
