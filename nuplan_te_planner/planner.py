@@ -390,6 +390,8 @@ class TEPlanner:
             if learned.is_finite():
                 trajectory = trajectory.switched_to(learned, int(round(cfg.hybrid_horizon_s / cfg.dt_s)))
                 report.hybrid_tail = True
+            else:
+                self._note(report, "the planner head's plan is not finite; the winner is returned throughout")
         t2 = time.perf_counter()
         report.timings_ms["scoring"] = (t2 - t1) * 1000.0
         report.timings_ms["total"] = (t2 - start) * 1000.0
