@@ -138,6 +138,22 @@ def test_bad_input_still_gives_a_safe_trajectory(planner, case):
     assert_safe_trajectory(result, scene)
 
 
+@pytest.mark.parametrize("case", list(_bad_scenes()))
+def test_bad_input_with_the_hybrid_output_still_gives_a_safe_trajectory(model, case):
+    scene = _bad_scenes()[case]
+    result = TEPlanner(model, config=PlannerConfig(hybrid_horizon_s=2.0)).plan(scene)
+    assert_safe_trajectory(result, scene)
+    assert result.report.hybrid_tail == (result.report.decision == "scored")
+
+
+def test_hybrid_output_without_the_model_returns_the_winner():
+    torch.manual_seed(0)
+    result = TEPlanner(RaisingGameFormer().eval(), config=PlannerConfig(hybrid_horizon_s=2.0)).plan(
+        make_scene(ego_speed_mps=8.0)
+    )
+    assert result.report.decision == "scored" and not result.report.hybrid_tail
+
+
 def test_nan_agent_is_dropped_and_logged(planner, caplog):
     scene = _bad_scenes()["NaN in an agent's state"]
     with caplog.at_level(logging.WARNING, logger="nuplan_te_planner"):
