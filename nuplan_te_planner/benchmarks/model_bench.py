@@ -131,7 +131,7 @@ def bench_device(
                 cases[implementation, name] = (partial(model.set_gate, gate), forward)
         with torch.inference_mode():
             times = time_interleaved(cases, device, warmup, runs)
-        for (implementation, name), (total, decoder, decodes) in measured.items():
+        for (implementation, name), (total_flops, decoder_flops, decodes) in measured.items():
             samples = times[implementation, name]
             rows.append(
                 Row(
@@ -141,8 +141,8 @@ def bench_device(
                     setting=name,
                     median_ms=statistics.median(samples),
                     p90_ms=sorted(samples)[max(0, int(0.9 * len(samples)) - 1)],
-                    gflops=total / 1e9 / batch,
-                    decoder_gflops=decoder / 1e9 / batch,
+                    gflops=total_flops / 1e9 / batch,
+                    decoder_gflops=decoder_flops / 1e9 / batch,
                     decodes_per_scene=decodes,
                 )
             )
