@@ -54,6 +54,22 @@ def test_gate_off_outputs_match_the_official_model(reference, gate):
     assert torch.allclose(plan, expected["plan"], atol=1e-4, rtol=0)
 
 
+def test_the_agent_by_agent_oracle_matches_the_official_model_too(reference):
+    """The tests' oracle for the gated decoder (benchmarks/per_agent_loop.py) is itself GameFormer-Planner's model."""
+    from nuplan_te_planner.benchmarks.per_agent_loop import forward_per_agent
+
+    path, inputs, expected = reference
+    model = load_gameformer(path)
+    with torch.no_grad():
+        outputs, plan = forward_per_agent(model, inputs)
+    real = outputs["agent_valid"]
+    for k in range(3):
+        for name in ("interactions", "scores"):
+            got, want = outputs[f"level_{k}_{name}"][real], expected[f"level_{k}_{name}"][real]
+            assert torch.allclose(got, want, atol=1e-4, rtol=0), f"level {k} {name} differ"
+    assert torch.allclose(plan, expected["plan"], atol=1e-4, rtol=0)
+
+
 def test_checkpoint_that_disagrees_with_the_config_is_refused(reference):
     path, _, _ = reference
     with pytest.raises(ValueError, match="has 2 decoder levels, the config asks for 3"):
