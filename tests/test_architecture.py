@@ -37,3 +37,15 @@ def test_the_core_does_not_import_the_devkit_adapter():
         if module.startswith("nuplan_te_planner.devkit")
     ]
     assert offenders == []
+
+
+def test_nothing_outside_the_benchmarks_imports_them():
+    """The benchmarks (among them the agent-by-agent decoder, a Python loop over agents) stay off the planner's path."""
+    offenders = [
+        f"{path.relative_to(PACKAGE.parent)}: {module}"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        if path.relative_to(PACKAGE).parts[0] != "benchmarks"
+        for module in _imported_modules(path)
+        if module.startswith("nuplan_te_planner.benchmarks")
+    ]
+    assert offenders == []
