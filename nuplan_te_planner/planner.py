@@ -370,7 +370,7 @@ class TEPlanner:
             sources += ["ego_modes"] * len(xy)
             prior.append(probability)
         plan_pose = None  # the planner head's plan, (steps + 1, 3) rear axle, global frame
-        if outputs is not None:
+        if outputs is not None and ("planner_plan" in cfg.candidate_sources or cfg.hybrid_horizon_s is not None):
             plan = outputs["plan"][:steps]
             xy = np.concatenate([anchor[None, :2], _to_global(plan[:, :2], anchor)], 0)
             plan_pose = np.concatenate([xy, np.concatenate([[anchor[2]], plan[:, 2] + anchor[2]])[:, None]], -1)
