@@ -12,10 +12,11 @@ The same three settings also run through :mod:`~nuplan_te_planner.benchmarks.per
 order of work: one call per agent, each recomputing the level's shared work) at the batch sizes of
 ``--per-agent-loop-batches`` (default 1), so that the gate's savings can be read for both structures.
 
-It prints the median forward time over ``--runs`` runs after warm-up (the three settings timed round-robin, one call
-of each per round, so that drift of the host's speed does not favour one of them), the 90th percentile, FLOPs per
-forward (``torch.utils.flop_counter``, whole model and decoder only), the agent-decodes per scene, and ratios against
-gate off.
+It prints the median forward time over ``--runs`` runs after warm-up (all cases timed round-robin, one call of each
+per round, so that drift of the host's speed does not favour one of them), the 90th percentile, the median time of
+the decoder alone on the same encoder outputs (the part of the forward the gate acts on), FLOPs per forward
+(``torch.utils.flop_counter``, whole model and decoder only), the agent-decodes per scene, and ratios against gate
+off.
 Weights are random (``torch.manual_seed(0)``) unless ``--checkpoint`` is given: FLOPs and time do not depend on the
 weights, only on who is frozen.
 """
@@ -27,7 +28,7 @@ import statistics
 import time
 from dataclasses import dataclass
 from functools import partial
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Dict, Hashable, List, Optional, Tuple
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -38,6 +39,8 @@ from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
 
 BATCHED = "batched"
 PER_AGENT_LOOP = "per-agent loop"
+FORWARD = "forward"  # what a timing case runs: the whole model ...
+DECODER = "decoder"  # ... or its decoder alone, on encoder outputs computed once
 
 
 @dataclass
@@ -48,6 +51,7 @@ class Row:
     setting: str
     median_ms: float
     p90_ms: float
+    decoder_median_ms: float  # the decoder alone, on the same encoder outputs (the part the gate acts on)
     gflops: float
     decoder_gflops: float
     decodes_per_scene: float
@@ -59,12 +63,15 @@ def _sync(device: torch.device) -> None:
 
 
 def time_interleaved(
-    cases: Dict[str, Tuple[Callable[[], object], Callable[[], object]]], device: torch.device, warmup: int, runs: int
-) -> Dict[str, List[float]]:
+    cases: Dict[Hashable, Tuple[Callable[[], object], Callable[[], object]]],
+    device: torch.device,
+    warmup: int,
+    runs: int,
+) -> Dict[Hashable, List[float]]:
     """Wall times [ms] of several ``name -> (prepare, fn)`` cases, taken round-robin: each round runs every case once
     (``prepare`` untimed, then ``fn`` timed), so that a host getting slower or faster during the benchmark shifts
     every case alike and the ratios between them stay fair. ``warmup`` untimed rounds, then ``runs`` timed ones."""
-    samples: Dict[str, List[float]] = {name: [] for name in cases}
+    samples: Dict[Hashable, List[float]] = {name: [] for name in cases}
     for round_index in range(warmup + runs):
         for name, (prepare, fn) in cases.items():
             prepare()
@@ -115,6 +122,8 @@ def bench_device(
                 partial(forward_per_agent, model, inputs),
                 partial(decode_per_agent, model.decoder),
             )
+        with torch.inference_mode():
+            encoded = model.encoder(inputs)  # the gate does not act on the encoder: one encoding for every setting
         measured = {}
         cases = {}
         for implementation, (forward, decode) in decoders.items():
@@ -122,17 +131,17 @@ def bench_device(
                 model.set_gate(gate)
                 with torch.inference_mode():
                     out, _ = forward()
-                    encoded = model.encoder(inputs)
                     measured[implementation, name] = (
                         flops(forward),
                         flops(partial(decode, encoded)),
                         float(out["agent_decodes"].float().mean().item()),
                     )
-                cases[implementation, name] = (partial(model.set_gate, gate), forward)
+                cases[implementation, name, FORWARD] = (partial(model.set_gate, gate), forward)
+                cases[implementation, name, DECODER] = (partial(model.set_gate, gate), partial(decode, encoded))
         with torch.inference_mode():
             times = time_interleaved(cases, device, warmup, runs)
         for (implementation, name), (total_flops, decoder_flops, decodes) in measured.items():
-            samples = times[implementation, name]
+            samples = times[implementation, name, FORWARD]
             rows.append(
                 Row(
                     device=device.type,
@@ -141,6 +150,7 @@ def bench_device(
                     setting=name,
                     median_ms=statistics.median(samples),
                     p90_ms=sorted(samples)[max(0, int(0.9 * len(samples)) - 1)],
+                    decoder_median_ms=statistics.median(times[implementation, name, DECODER]),
                     gflops=total_flops / 1e9 / batch,
                     decoder_gflops=decoder_flops / 1e9 / batch,
                     decodes_per_scene=decodes,
@@ -152,8 +162,8 @@ def bench_device(
 
 def print_table(rows: List[Row]) -> None:
     header = (
-        f"{'device':6} {'batch':>5} {'decoder':14} {'setting':14} {'median ms':>10} {'p90 ms':>8} "
-        f"{'GFLOPs/scene':>12} {'dec GFLOPs':>10} {'decodes':>7} {'time x':>7} {'dec FLOPs x':>11}"
+        f"{'device':6} {'batch':>5} {'decoder':14} {'setting':14} {'median ms':>10} {'p90 ms':>8} {'dec ms':>8} "
+        f"{'GFLOPs/scene':>12} {'dec GFLOPs':>10} {'decodes':>7} {'time x':>7} {'dec time x':>10} {'dec FLOPs x':>11}"
     )
     print(header)
     print("-" * len(header))
@@ -162,7 +172,8 @@ def print_table(rows: List[Row]) -> None:
         b = base[(r.device, r.batch, r.decoder)]
         print(
             f"{r.device:6} {r.batch:5d} {r.decoder:14} {r.setting:14} {r.median_ms:10.2f} {r.p90_ms:8.2f} "
-            f"{r.gflops:12.3f} {r.decoder_gflops:10.3f} {r.decodes_per_scene:7.1f} {r.median_ms / b.median_ms:7.2f} "
+            f"{r.decoder_median_ms:8.2f} {r.gflops:12.3f} {r.decoder_gflops:10.3f} {r.decodes_per_scene:7.1f} "
+            f"{r.median_ms / b.median_ms:7.2f} {r.decoder_median_ms / b.decoder_median_ms:10.2f} "
             f"{r.decoder_gflops / b.decoder_gflops:11.2f}"
         )
     print("\nratios are against 'gate off' with the same device, batch and decoder (x < 1: cheaper)")
@@ -172,7 +183,8 @@ def print_table(rows: List[Row]) -> None:
         )
         print(
             f"{device} batch {batch} {decoder}: half frozen saves "
-            f"{100 * (1 - half.decoder_gflops / b.decoder_gflops):.1f}% of the decoder FLOPs and "
+            f"{100 * (1 - half.decoder_gflops / b.decoder_gflops):.1f}% of the decoder FLOPs, "
+            f"{100 * (1 - half.decoder_median_ms / b.decoder_median_ms):.1f}% of the decoder time and "
             f"{100 * (1 - half.median_ms / b.median_ms):.1f}% of the forward time"
         )
     for (device, batch, decoder), b in base.items():
