@@ -213,7 +213,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     sim.add_argument(
         "--forecast-mode",
         default="most_likely",
-        help="the agents' futures the scorer checks: most_likely / weighted (the model's) or constant_velocity",
+        help="the agents' futures the scorer checks: most_likely / weighted (the model's), constant_velocity, or "
+        "hedged (the worst of most_likely and constant_velocity)",
     )
     sim.add_argument(
         "--hybrid-horizon",

@@ -276,3 +276,12 @@ def test_hybrid_output_never_splits_a_stop(model):
     result = TEPlanner(model, config=dataclasses.replace(RULES, hybrid_horizon_s=2.0)).plan(scene)
     assert result.report.decision == "emergency_stop" and not result.report.hybrid_tail
     assert result.trajectory.speed_mps[-1] == 0.0
+
+
+@pytest.mark.parametrize("forecast_mode", ["weighted", "hedged"])
+def test_every_forecast_mode_plans_a_safe_trajectory_and_reports_its_forecasts(model, forecast_mode):
+    scene = traffic_scene(20, seed=1)
+    result = TEPlanner(model, config=PlannerConfig(forecast_mode=forecast_mode)).plan(scene)
+    assert_safe_trajectory(result, scene)
+    modes = {"weighted": 6, "hedged": 2}[forecast_mode]
+    assert result.report.forecast_pose.shape[1] == modes

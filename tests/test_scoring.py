@@ -14,6 +14,7 @@ from nuplan_te_planner.scoring import (
     ScorerConfig,
     ScoringMap,
     constant_velocity_forecasts,
+    model_forecasts,
 )
 
 DT = 0.1
@@ -130,3 +131,48 @@ def test_weighted_forecasts_give_the_expected_collision_score():
     )
     result = score(scene, [profile(10.0)], forecasts=forecasts)
     assert result.metrics["no_ego_at_fault_collisions"][0] == pytest.approx(0.7)
+
+
+def test_worst_case_forecasts_count_a_collision_in_any_mode():
+    scene = make_scene(ego_speed_mps=10.0)
+    t = np.arange(41) * DT
+    in_lane = np.stack([np.full_like(t, 25.0), np.zeros_like(t), np.zeros_like(t)], -1)  # stopped ahead
+    aside = in_lane + np.array([0.0, -20.0, 0.0])
+    fields = (
+        ("a",),
+        np.array([AgentType.VEHICLE]),
+        np.array([[4.6, 1.9]]),
+        np.stack([aside, in_lane])[None],
+        np.zeros((1, 2, 41)),
+        np.array([[0.5, 0.5]]),
+        np.array([True]),
+    )
+    candidates = [profile(10.0), profile(10.0, accel=-4.0)]
+    expected = score(scene, candidates, forecasts=AgentForecasts(*fields))
+    worst = score(scene, candidates, forecasts=AgentForecasts(*fields, worst_case=True))
+    assert expected.metrics["no_ego_at_fault_collisions"].tolist() == [0.5, 1.0]
+    assert worst.metrics["no_ego_at_fault_collisions"].tolist() == [0.0, 1.0]
+    assert worst.metrics["time_to_collision_within_bound"][0] == 0.0
+    assert worst.time_to_at_fault_collision_s[0] < 2.0 and np.isinf(worst.time_to_at_fault_collision_s[1])
+
+
+def test_hedged_forecasts_are_the_most_likely_mode_and_constant_velocity():
+    scene = make_scene(ego_speed_mps=10.0, agents=[AgentSpec(20.0, 3.5, 0.0, 8.0), AgentSpec(-15.0, 0.0, 0.0, 9.0)])
+    steps = 40
+    # the model predicted agent 0 (feature row 0) swerving into the ego's lane, 6 modes, mode 2 the most likely
+    local = np.zeros((1, 6, 80, 2))
+    local[0, :, :, 0] = 20.0 + 8.0 * np.arange(1, 81) * DT
+    local[0, 2, :, 1] = np.linspace(3.5, 0.0, 80)
+    local[0, [0, 1, 3, 4, 5], :, 1] = 3.5
+    logits = np.array([[0.0, 0.1, 2.0, 0.0, -1.0, 0.3]])
+    neighbor_index = np.array([0, -1])
+    likely = model_forecasts(scene, neighbor_index, local, logits, "most_likely", steps, DT)
+    hedged = model_forecasts(scene, neighbor_index, local, logits, "hedged", steps, DT)
+    constant = constant_velocity_forecasts(scene, steps, DT)
+    assert hedged.worst_case and not likely.worst_case
+    assert hedged.pose.shape == (2, 2, steps + 1, 3)
+    np.testing.assert_array_equal(hedged.pose[:, 0], likely.pose[:, 0])  # the model's agent: its most likely mode
+    np.testing.assert_array_equal(hedged.pose[0, 1], constant.pose[0, 0])  # ... and its constant-velocity future
+    np.testing.assert_array_equal(hedged.pose[1, 1], constant.pose[1, 0])  # the other: constant velocity only
+    np.testing.assert_allclose(hedged.probability.sum(axis=1), 1.0)
+    assert hedged.from_model.tolist() == [True, False]

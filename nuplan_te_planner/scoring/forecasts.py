@@ -1,11 +1,14 @@
 """Other agents' futures for scoring, from the model's predictions or by constant velocity (global frame).
 
-Three sources (:data:`FORECAST_MODES`):
+Four sources (:data:`FORECAST_MODES`):
 
 * ``most_likely``: each predicted agent follows its most probable mode of the last game level;
 * ``weighted``: each predicted agent keeps all its modes with their probabilities; the scorer takes the expectation
   of its collision and TTC metrics over them (agents independent);
-* ``constant_velocity``: everybody keeps its current velocity (for comparison).
+* ``constant_velocity``: everybody keeps its current velocity (PDM-Closed's forecast);
+* ``hedged``: each predicted agent has two futures, its most probable mode and constant velocity, and the scorer
+  takes the worst of the two (:attr:`AgentForecasts.worst_case`): a candidate must be safe against what the model
+  predicts and against what PDM-Closed assumes. For a model whose predictions are not yet to be trusted alone.
 
 Agents the model does not predict (neighbour rows beyond its ``neighbors`` setting, agents the feature builder
 skipped) move at constant velocity; static objects stay where they are.
@@ -20,7 +23,7 @@ import numpy as np
 
 from nuplan_te_planner.scene import AgentType, Scene
 
-FORECAST_MODES = ("most_likely", "weighted", "constant_velocity")
+FORECAST_MODES = ("most_likely", "weighted", "constant_velocity", "hedged")
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,9 @@ class AgentForecasts:
     :param speed_mps: ``(A, M, T + 1)`` speed [m/s].
     :param probability: ``(A, M)``, each row sums to 1 (unused modes have 0).
     :param from_model: ``(A,)`` whether the future came from the model.
+    :param worst_case: False: the modes are alternatives with the given probabilities, the scorer takes expectations
+        over them. True: every mode is a hypothesis the ego must be safe against, the scorer counts a collision or a
+        TTC violation with an agent when it happens in any of its modes (``probability`` then only ranks the modes).
     """
 
     track_tokens: Tuple[str, ...]
@@ -42,6 +48,12 @@ class AgentForecasts:
     speed_mps: np.ndarray
     probability: np.ndarray
     from_model: np.ndarray
+    worst_case: bool = False
+
+    def mode_weights(self) -> np.ndarray:
+        """``(A, M)`` what a violation in each mode counts for the scorer: the probabilities, or 1 for every mode
+        when :attr:`worst_case` (the scorer clips the per-agent sum at 1)."""
+        return np.ones_like(self.probability) if self.worst_case else self.probability
 
     def __len__(self) -> int:
         return len(self.track_tokens)
@@ -124,7 +136,8 @@ def model_forecasts(
     :param positions_ego: ``(P, M, 80, 2)`` predicted positions of the first ``P`` neighbour rows, ego frame at the rear
         axle (the model's ``level_K_interactions[..., :2]`` without the ego row), one per 0.1 s from t + 0.1 s.
     :param mode_logits: ``(P, M)`` the decoder's mode scores.
-    :param mode: ``most_likely`` or ``weighted`` (``constant_velocity`` ignores the model).
+    :param mode: one of :data:`FORECAST_MODES` (``constant_velocity`` ignores the model; ``hedged`` gives each
+        predicted agent its most likely mode and its constant-velocity future, mode 0 and 1, to be taken worst case).
     """
     if mode not in FORECAST_MODES:
         raise ValueError(f"forecast mode must be one of {FORECAST_MODES}, got {mode!r}")
@@ -156,12 +169,18 @@ def model_forecasts(
     logits = np.asarray(mode_logits[rows], dtype=np.float64)
     prob = np.exp(logits - logits.max(axis=1, keepdims=True))
     prob /= prob.sum(axis=1, keepdims=True)
-    if mode == "most_likely":
+    if mode in ("most_likely", "hedged"):
         best = np.argmax(prob, axis=1)
         pick = np.arange(len(rows))
         xy, heading, speed = xy[pick, best][:, None], heading[pick, best][:, None], speed[pick, best][:, None]
         prob = np.ones((len(rows), 1))
         num_modes = 1
+    if mode == "hedged":  # mode 1: the agent's constant-velocity future, as every other agent's
+        xy = np.concatenate([xy, base.pose[slots, :, :, :2]], axis=1)
+        heading = np.concatenate([heading, base.pose[slots, :, :, 2]], axis=1)
+        speed = np.concatenate([speed, base.speed_mps[slots]], axis=1)
+        prob = np.full((len(rows), 2), 0.5)
+        num_modes = 2
     pose = np.repeat(base.pose, num_modes, axis=1)
     speeds = np.repeat(base.speed_mps, num_modes, axis=1)
     probability = np.zeros((len(base), num_modes))
@@ -171,4 +190,6 @@ def model_forecasts(
     probability[slots] = prob
     from_model = base.from_model.copy()
     from_model[slots] = True
-    return AgentForecasts(base.track_tokens, base.agent_type, base.size_m, pose, speeds, probability, from_model)
+    return AgentForecasts(
+        base.track_tokens, base.agent_type, base.size_m, pose, speeds, probability, from_model, mode == "hedged"
+    )

@@ -26,7 +26,8 @@ scoring horizon against the agents' forecasts and the map, with nuPlan's definit
 
 With ``weighted`` forecasts an agent has several modes: the collision and TTC metrics become expectations over its
 modes (agents independent): ``prod_a (1 - P_a)`` where ``P_a`` is the probability of the at-fault collision (or TTC
-violation) with agent ``a``.
+violation) with agent ``a``. With ``hedged`` forecasts (:attr:`AgentForecasts.worst_case`) ``P_a`` is 1 when the
+collision (or violation) happens in any of the agent's modes.
 
 ``total = collisions * drivable * direction * making_progress * (5 progress + 5 ttc + 4 speed + 2 comfort) / 16``.
 """
@@ -295,8 +296,8 @@ class CandidateScorer:
         fault = np.zeros((c, a, m), dtype=bool)
         fault[cc[at_fault], aa[at_fault], mm[at_fault]] = True
 
-        prob = forecasts.probability[None]  # (1, A, M)
-        p_fault = (fault * prob).sum(-1)  # (C, A)
+        prob = forecasts.mode_weights()[None]  # (1, A, M)
+        p_fault = np.minimum(1.0, (fault * prob).sum(-1))  # (C, A)
         kind = forecasts.agent_type
         score = np.ones(c)
         for members, threshold in (
@@ -463,7 +464,7 @@ class CandidateScorer:
                     agent_box + tau * agent_velocity[ni][:, None, :],
                 )
                 violation[ci[ni][hit], ai[ni][hit], mi[ni][hit]] = True
-        p = (violation * forecasts.probability[None]).sum(-1)  # (C, A)
+        p = np.minimum(1.0, (violation * forecasts.mode_weights()[None]).sum(-1))  # (C, A)
         return np.prod(1.0 - p, axis=1)
 
     # ------------------------------------------------------------------------------------------------ comfort
