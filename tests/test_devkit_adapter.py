@@ -223,3 +223,43 @@ def test_nuplan_entry_points_compose_the_presets(entry, monkeypatch):
     assert planner.config.thresholds == (40.0, 30.0)
     if entry == "default_simulation":
         assert cfg.scenario_builder._target_.endswith("Synth14ScenarioBuilder")
+
+
+# ---------------------------------------------------------------------------------------------- route repair
+def test_route_repair_restores_a_route_that_starts_late_and_has_a_gap(light_scenario, caplog):
+    route = list(light_scenario.get_route_roadblock_ids())
+    start = light_scenario.initial_ego_state.rear_axle
+    ego_block = light_scenario.map_api.get_one_map_object(Point2D(start.x, start.y), SemanticMapLayer.ROADBLOCK)
+    k = route.index(ego_block.id)  # Synth14's route starts behind the ego
+    assert len(route) >= k + 4, route
+    broken = route[k + 1 : k + 2] + route[k + 3 :]  # starts after the ego's roadblock and misses one
+    planner = _random_planner()
+    planner.initialize(PlannerInitialization(broken, light_scenario.get_mission_goal(), light_scenario.map_api))
+    with caplog.at_level(logging.INFO, logger="nuplan_te_planner.devkit.route_graph"):
+        planner.compute_planner_trajectory(_planner_input(light_scenario))
+    repair = planner.route_repair
+    assert repair.roadblock_ids == tuple(route[k:])
+    assert repair.prepended == (route[k],) and repair.inserted == (route[k + 2],)
+    assert "route repaired" in caplog.text
+    # the scene marks the ego's lanes as on the route again; without the repair they are off it
+    history = _planner_input(light_scenario).history
+    lanes = planner._scenes.build(history).map.lanes
+    np.testing.assert_array_equal(lanes.on_route, [r in route[k:] for r in lanes.roadblock_ids])
+    unrepaired = _random_planner(repair_route=False)
+    unrepaired.initialize(PlannerInitialization(broken, light_scenario.get_mission_goal(), light_scenario.map_api))
+    unrepaired.compute_planner_trajectory(_planner_input(light_scenario))
+    off = unrepaired._scenes.build(history).map.lanes
+    ego_lanes = [r == route[k] for r in off.roadblock_ids]
+    assert any(ego_lanes) and not off.on_route[ego_lanes].any() and lanes.on_route[ego_lanes].all()
+
+
+def test_route_repair_can_be_switched_off_and_leaves_a_sound_route_alone(light_scenario):
+    route = list(light_scenario.get_route_roadblock_ids())
+    planner = _random_planner(repair_route=False)
+    planner.initialize(PlannerInitialization(route[3:], light_scenario.get_mission_goal(), light_scenario.map_api))
+    planner.compute_planner_trajectory(_planner_input(light_scenario))
+    assert planner.route_repair is None and planner._scenes.route_roadblock_ids == tuple(route[3:])
+    sound = _initialized(_random_planner(), light_scenario)
+    sound.compute_planner_trajectory(_planner_input(light_scenario))
+    assert not sound.route_repair.changed and sound.route_repair.unresolved == ()
+    assert sound._scenes.route_roadblock_ids == tuple(route)

@@ -16,5 +16,6 @@ te_gameformer_ungated:
   torch_threads: null                 # intra-op threads; null keeps torch's default
   query_radius_m: 60.0                # lanes and crosswalks (GameFormer-Planner's map query)
   drivable_radius_m: 110.0            # drivable area and stop lines for the scorer
+  repair_route: true                  # PDM-Closed's route repair at the first step (false: the route as given)
   seed: 0                             # torch seed of the random weights when no checkpoint is set
   planner_name: te_gameformer_ungated

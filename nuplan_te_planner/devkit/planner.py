@@ -40,9 +40,11 @@ from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTr
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory  # noqa: E402
 
 from nuplan_te_planner.control import VehicleParameters  # noqa: E402
+from nuplan_te_planner.devkit.route_graph import repair_nuplan_route  # noqa: E402
 from nuplan_te_planner.devkit.scene_builder import SceneBuilder  # noqa: E402
 from nuplan_te_planner.model import GameFormer  # noqa: E402
 from nuplan_te_planner.planner import PlannedTrajectory, PlannerConfig, PlanReport, TEPlanner, straight_stop  # noqa: E402
+from nuplan_te_planner.route import RouteRepair  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -99,6 +101,9 @@ class TEGameFormerPlanner(AbstractPlanner):
         after it (None: the winner throughout; see :class:`PlannerConfig`).
     :param device: torch device; :param torch_threads: intra-op threads (None: torch's default).
     :param query_radius_m: / :param drivable_radius_m: map query radii (see :class:`SceneBuilder`).
+    :param repair_route: repair the scenario's route at the first planning step (:mod:`nuplan_te_planner.route`:
+        prepend the roadblocks from the ego to the route, fill gaps), as PDM-Closed does; False uses it as given,
+        as GameFormer-Planner does.
     :param seed: torch seed for the random weights when ``checkpoint_path`` is None.
     :param planner_name: the name nuPlan files results under.
     :param config: a complete :class:`PlannerConfig` (Python use); the keyword settings above override its fields.
@@ -119,6 +124,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         torch_threads: Optional[int] = None,
         query_radius_m: float = 60.0,
         drivable_radius_m: float = 110.0,
+        repair_route: bool = True,
         seed: int = 0,
         planner_name: str = "te_gameformer",
         config: Optional[PlannerConfig] = None,
@@ -139,10 +145,13 @@ class TEGameFormerPlanner(AbstractPlanner):
         self.torch_threads = torch_threads
         self.query_radius_m = float(query_radius_m)
         self.drivable_radius_m = float(drivable_radius_m)
+        self.repair_route = bool(repair_route)
         self.seed = int(seed)
         self._name = str(planner_name)
         self._planner: Optional[TEPlanner] = None
         self._scenes: Optional[SceneBuilder] = None
+        self._route_pending = False  # the route still awaits its repair (the ego's position comes with the first input)
+        self.route_repair: Optional[RouteRepair] = None  # what the repair did in this scenario
         self.last_report: Optional[PlanReport] = None
 
     # ------------------------------------------------------------------------------------------ AbstractPlanner
@@ -164,11 +173,16 @@ class TEGameFormerPlanner(AbstractPlanner):
             query_radius_m=self.query_radius_m,
             drivable_radius_m=self.drivable_radius_m,
         )
+        self._route_pending = self.repair_route
+        self.route_repair = None
 
     def compute_planner_trajectory(self, current_input: PlannerInput) -> AbstractTrajectory:
         if self._planner is None or self._scenes is None:
             raise RuntimeError("TEGameFormerPlanner.initialize() must be called before compute_planner_trajectory()")
         ego_state, _ = current_input.history.current_state
+        if self._route_pending:
+            self._route_pending = False
+            self._repair_route(ego_state)
         try:
             scene = self._scenes.build(
                 current_input.history, current_input.traffic_light_data, current_input.iteration.index
@@ -186,6 +200,21 @@ class TEGameFormerPlanner(AbstractPlanner):
         return InterpolatedTrajectory(to_ego_states(result.trajectory, ego_state.time_point, vehicle))
 
     # ------------------------------------------------------------------------------------------ helpers
+    def _repair_route(self, ego_state: EgoState) -> None:
+        """Repair the route once, where the ego is now; a repair that fails keeps the route as given (logged)."""
+        route = self._scenes.route_roadblock_ids
+        if not route:
+            logger.warning("te_gameformer: the scenario has an empty route; planning without one")
+            return
+        try:
+            self.route_repair = repair_nuplan_route(
+                self._scenes.map_api, route, ego_state.rear_axle.x, ego_state.rear_axle.y
+            )
+        except Exception:  # odd map data must not stop the simulation: keep the given route
+            logger.exception("te_gameformer: could not repair the route; using it as given")
+            return
+        self._scenes.set_route(self.route_repair.roadblock_ids)
+
     def set_thresholds(self, thresholds: Optional[Sequence[float]]) -> None:
         """Change the TE gate thresholds at run time (None: gate off)."""
         self.config = replace(self.config, thresholds=None if thresholds is None else tuple(thresholds))

@@ -107,14 +107,18 @@ class SceneBuilder:
         dt_s: float = 0.1,
     ) -> None:
         self.map_api = map_api
-        self.route_roadblock_ids = tuple(str(r) for r in route_roadblock_ids)
-        self._route = frozenset(self.route_roadblock_ids)
+        self.set_route(route_roadblock_ids)
         self.query_radius_m = float(query_radius_m)
         self.drivable_radius_m = float(drivable_radius_m)
         self.history_steps = int(history_steps)
         self.dt_s = float(dt_s)
         self._lanes: Dict[str, _LaneRecord] = {}
         self._rings: Dict[Tuple[int, str], np.ndarray] = {}
+
+    def set_route(self, route_roadblock_ids: Sequence[str]) -> None:
+        """Replace the route (e.g. by its repair, :mod:`nuplan_te_planner.route`); later scenes use it."""
+        self.route_roadblock_ids = tuple(str(r) for r in route_roadblock_ids)
+        self._route = frozenset(self.route_roadblock_ids)
 
     # ------------------------------------------------------------------------------------------------ entry
     def build(
