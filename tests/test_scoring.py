@@ -115,41 +115,34 @@ def test_red_light_on_the_route_is_an_obstacle():
     assert score(green, [profile(8.0)]).metrics["no_ego_at_fault_collisions"][0] == 1.0
 
 
-def test_weighted_forecasts_give_the_expected_collision_score():
-    scene = make_scene(ego_speed_mps=10.0)
+def stopped_ahead_or_aside(probability, worst_case=False) -> AgentForecasts:
+    """One car with two modes over 4 s: stopped 25 m ahead in the ego's lane, or 20 m aside."""
     t = np.arange(41) * DT
-    in_lane = np.stack([np.full_like(t, 25.0), np.zeros_like(t), np.zeros_like(t)], -1)  # stopped ahead
+    in_lane = np.stack([np.full_like(t, 25.0), np.zeros_like(t), np.zeros_like(t)], -1)
     aside = in_lane + np.array([0.0, -20.0, 0.0])
-    forecasts = AgentForecasts(
+    return AgentForecasts(
         ("a",),
         np.array([AgentType.VEHICLE]),
         np.array([[4.6, 1.9]]),
         np.stack([in_lane, aside])[None],
         np.zeros((1, 2, 41)),
-        np.array([[0.3, 0.7]]),
+        np.array([probability]),
         np.array([True]),
+        worst_case,
     )
-    result = score(scene, [profile(10.0)], forecasts=forecasts)
+
+
+def test_weighted_forecasts_give_the_expected_collision_score():
+    scene = make_scene(ego_speed_mps=10.0)
+    result = score(scene, [profile(10.0)], forecasts=stopped_ahead_or_aside([0.3, 0.7]))
     assert result.metrics["no_ego_at_fault_collisions"][0] == pytest.approx(0.7)
 
 
 def test_worst_case_forecasts_count_a_collision_in_any_mode():
     scene = make_scene(ego_speed_mps=10.0)
-    t = np.arange(41) * DT
-    in_lane = np.stack([np.full_like(t, 25.0), np.zeros_like(t), np.zeros_like(t)], -1)  # stopped ahead
-    aside = in_lane + np.array([0.0, -20.0, 0.0])
-    fields = (
-        ("a",),
-        np.array([AgentType.VEHICLE]),
-        np.array([[4.6, 1.9]]),
-        np.stack([aside, in_lane])[None],
-        np.zeros((1, 2, 41)),
-        np.array([[0.5, 0.5]]),
-        np.array([True]),
-    )
     candidates = [profile(10.0), profile(10.0, accel=-4.0)]
-    expected = score(scene, candidates, forecasts=AgentForecasts(*fields))
-    worst = score(scene, candidates, forecasts=AgentForecasts(*fields, worst_case=True))
+    expected = score(scene, candidates, forecasts=stopped_ahead_or_aside([0.5, 0.5]))
+    worst = score(scene, candidates, forecasts=stopped_ahead_or_aside([0.1, 0.9], worst_case=True))
     assert expected.metrics["no_ego_at_fault_collisions"].tolist() == [0.5, 1.0]
     assert worst.metrics["no_ego_at_fault_collisions"].tolist() == [0.0, 1.0]
     assert worst.metrics["time_to_collision_within_bound"][0] == 0.0
