@@ -12,8 +12,9 @@ What it reads, as GameFormer-Planner's ``observation_adapter`` does:
   builders query) for lanes, lane connectors and crosswalks; within ``drivable_radius_m`` for roadblocks, roadblock
   connectors and car parks (the drivable area the scorer checks) and stop lines. Lane geometry is cached per map
   object id, so a step only pays for the spatial query.
-* **Route**: ``on_route`` marks lanes whose roadblock is one of the route's roadblock (connector) ids; traffic light
-  states come from ``traffic_light_data`` by lane connector id.
+* **Route**: ``on_route`` marks lanes whose roadblock is one of the route's roadblock (connector) ids (the planner
+  repairs the route at its first step, :meth:`SceneBuilder.set_route`); traffic light states come from
+  ``traffic_light_data`` by lane connector id.
 """
 
 from __future__ import annotations
