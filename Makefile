@@ -5,8 +5,12 @@ TORCH_SPEC ?= torch==2.13.0
 
 .PHONY: install test lint bench demo nuplan train
 
-# A GameFormer-Planner state dict for the demo and the nuPlan runs (empty: random weights), e.g. the one `make train` writes
+# A GameFormer-Planner state dict for the demo and the nuPlan runs (empty: the shipped checkpoints/synth14_gameformer.pth;
+# random: random weights)
 CHECKPOINT ?=
+# make train: minutes per piece (empty: to the end); run it again to continue where it stopped
+MINUTES ?=
+TRAIN_RUN ?= results/train_synth14
 
 install:
 	@$(PYTHON) -c "import torch" 2>/dev/null || $(PYTHON) -m pip install "$(TORCH_SPEC)"
@@ -21,6 +25,7 @@ lint:
 bench:
 	$(PYTHON) -m nuplan_te_planner.benchmarks.model_bench
 	$(PYTHON) -m nuplan_te_planner.benchmarks.planner_bench
+	$(PYTHON) -m nuplan_te_planner.benchmarks.train_bench
 
 # The project's main job: the TE planner on one scenario of each Synth14 type in all three challenges, then pictures.
 demo:
@@ -29,15 +34,20 @@ demo:
 
 # The TE planner on Synth14 through nuPlan's own run_simulation, all three challenges (needs nuplan-devkit installed).
 nuplan:
-	$(if $(CHECKPOINT),TE_GAMEFORMER_CHECKPOINT=$(abspath $(CHECKPOINT))) $(PYTHON) -m nuplan_te_planner.cli nuplan --challenge all --out results/nuplan worker=sequential
+	$(if $(CHECKPOINT),TE_GAMEFORMER_CHECKPOINT=$(if $(filter random,$(CHECKPOINT)),random,$(abspath $(CHECKPOINT)))) $(PYTHON) -m nuplan_te_planner.cli nuplan --challenge all --planner te_gameformer_synth14 --out results/nuplan worker=sequential
 
-# GameFormer trained by imitation on Synth14 (training seeds 1000-1029, validation 900-902; the demo evaluates seed 0):
-# a short CPU recipe, 700 steps of 32 (about 60 min on 2 cores); writes checkpoints/synth14_gameformer.pth.
-# A demonstration of the pipeline, not a nuPlan-grade model (README, section Training).
+# The shipped checkpoint's recipe (checkpoints/MODEL_CARD.md): Synth14 samples (training seeds 1000-1199, validation
+# 900-909; the suite evaluates seeds 0..), then the resumable training run; `make train MINUTES=60` trains for an
+# hour and stops cleanly, `make train` again continues it. Then: te-planner export-checkpoint $(TRAIN_RUN)/best.pth ...
 train:
-	$(PYTHON) -m nuplan_te_planner.cli dataset --out results/train_data/train --seeds 1000 30 --stride 5
-	$(PYTHON) -m nuplan_te_planner.cli dataset --out results/train_data/valid --seeds 900 3 --stride 10
-	$(PYTHON) -m nuplan_te_planner.cli train --train results/train_data/train --valid results/train_data/valid \
-		--out results/train_synth14 --epochs 7 --max-steps-per-epoch 100 --lr 3e-4 --lr-milestones 4 6 \
-		--zero-init-plan-output --control-bound-weight 1.0
-	cp results/train_synth14/best.pth checkpoints/synth14_gameformer.pth
+	$(PYTHON) -m nuplan_te_planner.cli dataset --out results/train_data/train --seeds 1000 200 --stride 10 --workers 2
+	$(PYTHON) -m nuplan_te_planner.cli dataset --out results/train_data/valid --seeds 900 10 --stride 20 --workers 2
+	if [ -f $(TRAIN_RUN)/train_state.pt ]; then \
+		$(PYTHON) -m nuplan_te_planner.cli train --resume $(TRAIN_RUN) $(if $(MINUTES),--max-minutes $(MINUTES)); \
+	else \
+		$(PYTHON) -m nuplan_te_planner.cli train --train results/train_data/train --valid results/train_data/valid \
+			--out $(TRAIN_RUN) --batch-size 32 --lr 5e-4 --warmup-steps 300 --max-steps-per-epoch 500 --epochs 40 \
+			--lr-milestones 24 30 35 --zero-init-plan-output --control-bound-weight 1.0 --dropout 0 \
+			--validate-every-steps 250 --checkpoint-every-steps 100 --seed 17 --bucket-batches 32 \
+			$(if $(MINUTES),--max-minutes $(MINUTES)); \
+	fi

@@ -8,6 +8,8 @@ te-planner dataset --out DIR [--seeds 1000 30] [--stride 5]   (Synth14 training 
 te-planner nuplan-dataset --scenario-builder nuplan --scenario-filter F --out DIR [OVERRIDE ...]   (needs the devkit)
 te-planner calibrate --checkpoint C --samples DIR --fractions 0.3 0.3   (TE thresholds for a checkpoint)
 te-planner train --train DIR [--valid DIR] --out DIR [--epochs 20] ...   (GameFormer by imitation; state dicts)
+te-planner train --resume RUN_DIR [--max-minutes M]   (continue a stopped run exactly)
+te-planner export-checkpoint RUN_DIR/best.pth checkpoints/NAME.pth   (float16 + sha256, as checkpoints/ ships one)
 """
 
 from __future__ import annotations
@@ -19,6 +21,11 @@ from typing import List, Optional
 
 from nuplan_te_planner.runner.planners import PLANNERS
 from nuplan_te_planner.runner.simulation import CHALLENGES
+
+CHECKPOINT_HELP = (
+    "a GameFormer-Planner state dict (default: $TE_GAMEFORMER_CHECKPOINT, else the shipped Synth14 checkpoint; "
+    "'random': random weights, for smoke runs)"
+)
 
 
 def _thresholds(text: str):
@@ -110,24 +117,18 @@ def _crosscheck(args: argparse.Namespace) -> int:
 
 
 def _dataset(args: argparse.Namespace) -> int:
-    from nuplan_te_planner.scenarios.families import FAMILIES, generate
-    from nuplan_te_planner.training import synth14_sample_steps, synth14_samples, write_samples
+    from nuplan_te_planner.scenarios.families import FAMILIES
+    from nuplan_te_planner.training.samples import export_synth14
 
     names = sorted(FAMILIES) if args.types is None else list(args.types)
     unknown = set(names) - set(FAMILIES)
     if unknown:
         raise KeyError(f"unknown scenario types {sorted(unknown)}; known: {sorted(FAMILIES)}")
     first, count = args.seeds
-    written = 0
-    for name in names:
-        for seed in range(first, first + count):
-            scenario = generate(name, seed)
-            written += len(
-                write_samples(synth14_samples(scenario, synth14_sample_steps(scenario, args.stride)), args.out)
-            )
+    done = export_synth14(names, range(first, first + count), args.out, args.stride, args.workers, not args.quiet)
     print(
-        f"{written} samples ({len(names)} types x seeds {first}..{first + count - 1}, every {args.stride} steps) "
-        f"in {args.out}"
+        f"{done.written} samples written, {done.existing} already there ({len(names)} types x seeds "
+        f"{first}..{first + count - 1}, every {args.stride} steps) in {args.out}"
     )
     return 0
 
@@ -135,10 +136,11 @@ def _dataset(args: argparse.Namespace) -> int:
 def _nuplan_dataset(args: argparse.Namespace) -> int:
     from nuplan_te_planner.devkit.training_data import export_scenarios, scenarios_from_config
 
-    scenarios = scenarios_from_config(args.scenario_builder, args.scenario_filter, args.out, args.overrides)
-    summary = export_scenarios(scenarios, args.out, args.stride)
+    scenarios, worker = scenarios_from_config(args.scenario_builder, args.scenario_filter, args.out, args.overrides)
+    summary = export_scenarios(scenarios, args.out, args.stride, worker)
     print(
-        f"{summary.samples} samples from {summary.scenarios - len(summary.skipped)} of {summary.scenarios} scenarios "
+        f"{summary.samples} samples written, {summary.existing} already there, from "
+        f"{summary.scenarios - len(summary.skipped)} of {summary.scenarios} scenarios "
         f"(every {args.stride} iterations) in {args.out}"
         + (f"; skipped (too little future logged): {', '.join(summary.skipped)}" if summary.skipped else "")
     )
@@ -146,37 +148,85 @@ def _nuplan_dataset(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from nuplan_te_planner.training import SampleSet, TrainConfig, train
+    import json
+    import os
+    from dataclasses import asdict, fields
 
-    config = TrainConfig(
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        learning_rate=args.lr,
-        lr_milestones=tuple(args.lr_milestones),
-        seed=args.seed,
-        device=args.device,
-        encoder_layers=args.encoder_layers,
-        decoder_levels=args.decoder_levels,
-        max_steps_per_epoch=args.max_steps_per_epoch,
-        control_bound_weight=args.control_bound_weight,
-        zero_init_plan_output=args.zero_init_plan_output,
+    from nuplan_te_planner.training import SampleFiles, TrainConfig, train
+    from nuplan_te_planner.training.trainer import RESUMABLE_CHANGES
+
+    # settings a resumed run may change; elsewhere None means "the default"
+    workflow = {name: getattr(args, name, None) for name in RESUMABLE_CHANGES}
+    if args.resume:
+        run_file = os.path.join(args.resume, "run.json")
+        if not os.path.isfile(run_file):
+            raise FileNotFoundError(f"{args.resume!r} is not a training run (no run.json)")
+        with open(run_file) as f:
+            run = json.load(f)
+        config = TrainConfig(**{**run["config"], **{k: v for k, v in workflow.items() if v is not None}})
+        out, train_dir, valid_dir, init = args.resume, run["train"], run["valid"], run["init"]
+    else:
+        if not args.train or not args.out:
+            raise ValueError("te-planner train needs --train DIR and --out DIR (or --resume RUN_DIR)")
+        defaults = {f.name: f.default for f in fields(TrainConfig)}
+        config = TrainConfig(
+            batch_size=args.batch_size,
+            learning_rate=args.lr,
+            lr_milestones=tuple(args.lr_milestones),
+            warmup_steps=args.warmup_steps,
+            bucket_batches=args.bucket_batches,
+            seed=args.seed,
+            device=args.device,
+            encoder_layers=args.encoder_layers,
+            decoder_levels=args.decoder_levels,
+            max_steps_per_epoch=args.max_steps_per_epoch,
+            control_bound_weight=args.control_bound_weight,
+            zero_init_plan_output=args.zero_init_plan_output,
+            precision=args.precision,
+            dropout=args.dropout,
+            **{k: defaults[k] if v is None else v for k, v in workflow.items()},
+        )
+        out, train_dir, valid_dir, init = args.out, args.train, args.valid, args.init
+    train_set = SampleFiles.from_directory(train_dir, neighbors=config.neighbors)
+    valid_set = SampleFiles.from_directory(valid_dir, neighbors=config.neighbors) if valid_dir else None
+    if not args.resume and int(os.environ.get("RANK", "0")) == 0:
+        os.makedirs(out, exist_ok=True)
+        with open(os.path.join(out, "run.json"), "w") as f:
+            paths = {k: os.path.abspath(v) if v else None for k, v in (("train", train_dir), ("valid", valid_dir))}
+            json.dump({**paths, "init": init, "config": asdict(config)}, f, indent=1)
+    if not args.quiet:
+        print(f"{len(train_set)} training samples, {len(valid_set) if valid_set else 0} validation samples")
+    result = train(
+        train_set,
+        valid_set,
+        out,
+        config,
+        init_checkpoint=init,
+        progress=not args.quiet,
+        resume=bool(args.resume),
+        max_minutes=args.max_minutes,
     )
-    train_set = SampleSet.from_directory(args.train, neighbors=config.neighbors)
-    valid_set = SampleSet.from_directory(args.valid, neighbors=config.neighbors) if args.valid else None
-    print(f"{len(train_set)} training samples, {len(valid_set) if valid_set else 0} validation samples")
-    logs = train(train_set, valid_set, args.out, config, init_checkpoint=args.init, progress=not args.quiet)
-    best = min(logs, key=lambda log: (log.valid or log.train)["planner_ade"])
-    print(f"best epoch {best.epoch}: {best.row()}\nstate dicts and train_log.csv in {args.out}/ (best.pth)")
+    if not result.finished:
+        print(
+            f"stopped at step {result.step} ({result.samples} samples); continue with: te-planner train --resume {out}"
+        )
+    elif result.logs:
+        best = min(result.logs, key=lambda log: (log.valid or log.train)["planner_ade"])
+        print(f"best epoch {best.epoch}: {best.row()}\nstate dicts and train_log.csv in {out}/ (best.pth)")
     return 0
 
 
 def _calibrate(args: argparse.Namespace) -> int:
     from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
-    from nuplan_te_planner.training import SampleSet, calibrate_thresholds, evaluate
+    from nuplan_te_planner.model.checkpoint import resolve_checkpoint
+    from nuplan_te_planner.training import SampleFiles, calibrate_thresholds, evaluate
+    from nuplan_te_planner.training.calibration import entropy_per_level
+    from nuplan_te_planner.training.trainer import constant_velocity_metrics
 
     gate = GateConfig(freeze_ego=args.freeze_ego, normalization=args.normalization)
-    model = load_gameformer(args.checkpoint, gate=gate) if args.checkpoint else GameFormer(gate=gate).eval()
-    samples = SampleSet.from_directory(args.samples, neighbors=model.neighbors)
+    path = resolve_checkpoint(args.checkpoint)
+    model = load_gameformer(path, gate=gate) if path else GameFormer(gate=gate).eval()
+    samples = SampleFiles.from_directory(args.samples, neighbors=model.neighbors)
     result = calibrate_thresholds(model, samples, args.fractions)
     print(f"thresholds {list(round(t, 4) for t in result.thresholds)} over {len(samples)} samples")
     for k, (share, count) in enumerate(zip(result.frozen_share, result.candidates), start=1):
@@ -184,19 +234,40 @@ def _calibrate(args: argparse.Namespace) -> int:
     rows = {"gate off": None, "calibrated": result.thresholds}
     if args.compare:
         rows[f"{args.compare}"] = _thresholds(args.compare)
-    print("| gate | agent-decodes per scene | planner ADE m | planner FDE m | predictor ADE m | predictor FDE m |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    levels = entropy_per_level(model, samples)
+    print(
+        "TE of the neighbours per game level, gate off: "
+        + ", ".join(f"level {k} median {te['median']:.4g} mean {te['mean']:.4g}" for k, te in enumerate(levels))
+        + f" ({levels[0]['count']} neighbours)"
+    )
+    columns = ("agent-decodes per scene", "planner ADE m", "planner FDE m", "predictor ADE m", "predictor FDE m")
+    print("| gate | " + " | ".join(columns) + " | miss rate |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+
+    def print_row(name: str, m: dict, decodes: str) -> None:
+        print(
+            f"| {name} | {decodes} | {m['planner_ade']:.3f} | {m['planner_fde']:.3f} "
+            f"| {m['predictor_ade']:.3f} | {m['predictor_fde']:.3f} | {m['predictor_miss_rate']:.3f} |"
+        )
+
     for name, thresholds in rows.items():
         model.set_thresholds(thresholds)
         m = evaluate(model, samples)
-        print(
-            f"| {name} | {m['agent_decodes']:.2f} | {m['planner_ade']:.3f} | {m['planner_fde']:.3f} "
-            f"| {m['predictor_ade']:.3f} | {m['predictor_fde']:.3f} |"
-        )
+        print_row(name, m, f"{m['agent_decodes']:.2f}")
+    print_row("constant velocity (one mode)", constant_velocity_metrics(samples), "")
     return 0
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def _export_checkpoint(args: argparse.Namespace) -> int:
+    from nuplan_te_planner.model.checkpoint import write_half_checkpoint
+
+    digest = write_half_checkpoint(args.source, args.target)
+    print(f"{args.target} (float16), sha256 {digest} in {args.target}.sha256")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``te-planner`` command line (every subcommand and option)."""
     parser = argparse.ArgumentParser(prog="te-planner", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log warnings of every planner step")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -208,7 +279,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--types", nargs="+", default=None, help="scenario types (default: all 14)")
     sim.add_argument("--workers", type=int, default=2)
-    sim.add_argument("--checkpoint", default=None, help="GameFormer-Planner state dict (default: random weights)")
+    sim.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
     sim.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0), help="TE gate, e.g. 30,28 or none")
     sim.add_argument(
         "--forecast-mode",
@@ -237,7 +308,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     ren.add_argument("--type", required=True)
     ren.add_argument("--seed", type=int, default=0)
     ren.add_argument("--challenge", default="closed_loop_nonreactive_agents", choices=list(CHALLENGES[1:]))
-    ren.add_argument("--checkpoint", default=None)
+    ren.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
     ren.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0))
     ren.add_argument("--every", type=float, default=3.0, help="seconds between frames")
     ren.add_argument("--gif", action="store_true")
@@ -268,16 +339,22 @@ def main(argv: Optional[List[str]] = None) -> int:
         help="seeds per type (default 1000 30; the evaluation suite uses seeds from 0, keep them apart)",
     )
     data.add_argument("--stride", type=int, default=5, help="log steps between samples")
+    data.add_argument("--workers", type=int, default=1, help="processes (files already written are skipped)")
+    data.add_argument("--quiet", action="store_true", help="no progress bar")
     data.set_defaults(func=_dataset)
     nds = sub.add_parser("nuplan-dataset", help="training samples from nuPlan scenarios (needs nuplan-devkit)")
     nds.add_argument("--scenario-builder", default="nuplan", help="nuPlan's (nuplan, nuplan_mini) or synth14")
     nds.add_argument("--scenario-filter", default="test14_random", help="a scenario_filter config name")
     nds.add_argument("--out", required=True, help="sample directory (also nuPlan's output_dir)")
     nds.add_argument("--stride", type=int, default=5, help="iterations between samples")
-    nds.add_argument("overrides", nargs="*", help="further Hydra overrides, e.g. scenario_builder.data_root=...")
+    nds.add_argument(
+        "overrides",
+        nargs="*",
+        help="further Hydra overrides, e.g. scenario_builder.data_root=... worker=ray_distributed (default sequential)",
+    )
     nds.set_defaults(func=_nuplan_dataset)
     cal = sub.add_parser("calibrate", help="TE thresholds that freeze a chosen share of agents, for a checkpoint")
-    cal.add_argument("--checkpoint", default=None, help="a GameFormer-Planner state dict (default: random weights)")
+    cal.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
     cal.add_argument("--samples", required=True, help="a directory of sample .npz files (te-planner dataset)")
     cal.add_argument("--fractions", type=float, nargs="+", required=True, help="share frozen before each level")
     cal.add_argument("--freeze-ego", action="store_true")
@@ -285,18 +362,36 @@ def main(argv: Optional[List[str]] = None) -> int:
     cal.add_argument("--compare", default=None, help="thresholds to list too, e.g. 30,28")
     cal.set_defaults(func=_calibrate)
     tr = sub.add_parser("train", help="train GameFormer by imitation (GameFormer-Planner's recipe by default)")
-    tr.add_argument("--train", required=True, help="a directory of sample .npz files")
+    tr.add_argument("--train", default=None, help="a directory of sample .npz files (read as they are needed)")
     tr.add_argument("--valid", default=None)
-    tr.add_argument("--out", required=True)
-    tr.add_argument("--epochs", type=int, default=20)
+    tr.add_argument("--out", default=None, help="the run directory: state dicts, logs, training state")
+    tr.add_argument(
+        "--resume", default=None, metavar="RUN_DIR", help="continue a stopped run (its settings, data and state)"
+    )
+    tr.add_argument("--max-minutes", type=float, default=None, help="stop cleanly after M minutes (resumable)")
+    tr.add_argument("--epochs", type=int, default=None, help="default 20; with --resume: extend the run")
     tr.add_argument("--batch-size", type=int, default=32)
     tr.add_argument("--lr", type=float, default=1e-4)
     tr.add_argument("--lr-milestones", type=int, nargs="*", default=[10, 12, 14, 16, 18])
+    tr.add_argument("--warmup-steps", type=int, default=0, help="linear learning-rate warm-up (default: none)")
     tr.add_argument("--max-steps-per-epoch", type=int, default=None)
+    tr.add_argument(
+        "--bucket-batches",
+        type=int,
+        default=0,
+        metavar="B",
+        help="batches of similar-size samples (sorted within windows of B batches), so the padding trim saves more",
+    )
     tr.add_argument("--encoder-layers", type=int, default=3)
     tr.add_argument("--decoder-levels", type=int, default=2)
     tr.add_argument("--seed", type=int, default=3407)
-    tr.add_argument("--device", default="cpu")
+    tr.add_argument("--device", default="cpu", help="cpu, cuda (with torchrun: one GPU per process)")
+    tr.add_argument("--precision", default="32", choices=["32", "bf16", "fp16", "auto"], help="autocast precision")
+    tr.add_argument("--dropout", type=float, default=None, help="every dropout of the model (default: its 0.1)")
+    tr.add_argument("--workers", type=int, default=None, help="DataLoader worker processes (default 0)")
+    tr.add_argument("--threads", type=int, default=None, help="torch threads per process (default: the cores)")
+    tr.add_argument("--checkpoint-every-steps", type=int, default=None, metavar="K", help="save the training state")
+    tr.add_argument("--validate-every-steps", type=int, default=None, metavar="N", help="a curve.csv row")
     tr.add_argument("--init", default=None, help="a state dict to start from")
     tr.add_argument(
         "--control-bound-weight",
@@ -311,7 +406,17 @@ def main(argv: Optional[List[str]] = None) -> int:
     )
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_train)
-    args = parser.parse_args(argv)
+    exp = sub.add_parser(
+        "export-checkpoint", help="a state dict in float16 with its sha256 (how checkpoints/ ships one)"
+    )
+    exp.add_argument("source", help="a GameFormer state dict, e.g. <run>/best.pth")
+    exp.add_argument("target", help="e.g. checkpoints/synth14_gameformer.pth")
+    exp.set_defaults(func=_export_checkpoint)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
     try:
         return args.func(args)

@@ -46,6 +46,7 @@ from nuplan_te_planner.control import (
 )
 from nuplan_te_planner.features import FeatureBuilder, FeatureConfig
 from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
+from nuplan_te_planner.model.checkpoint import resolve_checkpoint
 from nuplan_te_planner.model.modules import FUTURE_DT_S, FUTURE_STEPS
 from nuplan_te_planner.scene import AgentsHistory, Scene
 from nuplan_te_planner.scoring import (
@@ -298,7 +299,12 @@ def _to_global(local_xy: np.ndarray, anchor: np.ndarray) -> np.ndarray:
 
 
 class TEPlanner:
-    """GameFormer with the TE gate, a PDM-style scorer and safety fallbacks; see the module docstring."""
+    """GameFormer with the TE gate, a PDM-style scorer and safety fallbacks; see the module docstring.
+
+    The model: ``model`` when given, else the state dict ``checkpoint_path`` names
+    (:func:`~nuplan_te_planner.model.checkpoint.resolve_checkpoint`: ``$TE_GAMEFORMER_CHECKPOINT``, else the
+    checkpoint shipped in ``checkpoints/``; ``"random"`` for random weights, logged).
+    """
 
     def __init__(
         self,
@@ -306,10 +312,10 @@ class TEPlanner:
         checkpoint_path: Optional[str] = None,
         config: PlannerConfig = PlannerConfig(),
     ) -> None:
-        if model is None and checkpoint_path is None:
-            raise ValueError("TEPlanner needs a GameFormer model or a checkpoint path")
         if model is None:
-            model = load_gameformer(checkpoint_path, gate=config.gate)
+            # no model: the checkpoint given, else $TE_GAMEFORMER_CHECKPOINT, else the shipped one ("random": random)
+            path = resolve_checkpoint(checkpoint_path)
+            model = load_gameformer(path, gate=config.gate) if path else GameFormer(gate=config.gate)
         self.config = config
         self.model = model.to(config.device).eval()
         self.model.set_gate(config.gate)

@@ -17,3 +17,28 @@ def test_model_bench_prints_both_decoders_and_the_ratios(capsys):
     # the gate's FLOP saving is structural: the same in every run, whatever the host's speed
     assert "batched: half frozen saves 20.4% of the decoder FLOPs, " in out
     assert "per-agent loop: half frozen saves 40.0% of the decoder FLOPs, " in out
+
+
+def test_train_bench_times_the_padded_loop_against_the_streaming_trainer(capsys):
+    from nuplan_te_planner.benchmarks import train_bench
+
+    train_bench.main(["--seeds", "1", "--steps", "1", "--rounds", "1", "--batch-size", "4"])
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| cpu |")]
+    assert [row.split("|")[2].strip() for row in rows] == [
+        "padded, in memory",
+        "trimmed, streamed",
+        "trimmed, streamed, bucketed",
+    ]
+    assert rows[0].split("|")[4].strip() == "1.00"
+    assert all(float(row.split("|")[3]) > 0 for row in rows)
+
+
+def test_planner_bench_times_the_model_stage_with_and_without_the_trim(capsys):
+    from nuplan_te_planner.benchmarks import planner_bench
+
+    planner_bench.main(
+        ["--agents", "10", "--runs", "1", "--warmup", "0", "--synth14-runs", "1", "--types", "changing_lane"]
+    )
+    out = capsys.readouterr().out
+    assert "Synth14 model stage" in out and "trimmed / padded" in out

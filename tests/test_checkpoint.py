@@ -42,3 +42,78 @@ def test_architecture_is_taken_from_the_checkpoint(tmp_path):
     assert len(loaded.encoder.fusion_encoder.layers) == 1 and loaded.decoder.levels == 1
     with pytest.raises(ValueError, match="has 1 encoder layers, the config asks for 3"):
         load_gameformer(path, encoder_layers=3)
+
+
+def test_damaged_files_name_the_path_and_say_what_they_are(tmp_path, model):
+    empty = tmp_path / "empty.pth"
+    empty.write_bytes(b"")
+    noise = tmp_path / "noise.pth"
+    noise.write_bytes(bytes(range(256)) * 64)
+    good = tmp_path / "good.pth"
+    torch.save(model.state_dict(), good)
+    truncated = tmp_path / "truncated.pth"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    for path in (empty, noise, truncated):
+        with pytest.raises(ValueError, match="corrupt or not a checkpoint") as error:
+            load_gameformer(path)
+        assert str(path) in str(error.value) and "weights_only=False" not in str(error.value)
+
+
+def test_a_checkpoint_that_differs_from_its_sha256_is_refused(tmp_path, model):
+    from nuplan_te_planner.model.checkpoint import file_sha256
+
+    path = tmp_path / "model.pth"
+    torch.save(model.state_dict(), path)
+    (tmp_path / "model.pth.sha256").write_text(f"{file_sha256(path)}  model.pth\n")
+    load_gameformer(path)  # matches
+    data = bytearray(path.read_bytes())
+    for i in range(64):  # flipped bytes inside the weights: torch.load alone would not notice
+        data[len(data) // 2 + 997 * i] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="damaged or not the expected one"):
+        load_gameformer(path)
+    with pytest.raises(ValueError, match="damaged"):
+        load_gameformer(path, sha256="0" * 64)
+
+
+def test_a_float16_state_dict_loads_into_the_float32_model(tmp_path, model, inputs):
+    path = tmp_path / "half.pth"
+    torch.save({k: v.half() if v.is_floating_point() else v for k, v in model.state_dict().items()}, path)
+    loaded = load_gameformer(path)
+    assert all(p.dtype == torch.float32 for p in loaded.parameters())
+    rounded = {k: v.half().float() if v.is_floating_point() else v for k, v in model.state_dict().items()}
+    assert all(torch.equal(loaded.state_dict()[k], rounded[k]) for k in rounded)
+
+
+def test_which_checkpoint_runs(tmp_path, monkeypatch, caplog):
+    import logging
+
+    from nuplan_te_planner.model import checkpoint
+
+    monkeypatch.delenv(checkpoint.CHECKPOINT_ENV, raising=False)
+    assert checkpoint.resolve_checkpoint("given.pth") == "given.pth"
+    monkeypatch.setenv(checkpoint.CHECKPOINT_ENV, "from_env.pth")
+    assert checkpoint.resolve_checkpoint() == "from_env.pth"
+    monkeypatch.delenv(checkpoint.CHECKPOINT_ENV)
+    monkeypatch.setattr(checkpoint, "SHIPPED_CHECKPOINT", tmp_path / "shipped.pth")
+    with pytest.raises(FileNotFoundError, match="none shipped"):
+        checkpoint.resolve_checkpoint()
+    (tmp_path / "shipped.pth").write_bytes(b"x")
+    assert checkpoint.resolve_checkpoint() == str(tmp_path / "shipped.pth")
+    with caplog.at_level(logging.WARNING, logger="nuplan_te_planner.model.checkpoint"):
+        assert checkpoint.resolve_checkpoint("random") is None
+    assert "RANDOM weights" in caplog.text
+
+
+def test_export_checkpoint_writes_float16_and_its_digest(tmp_path, model, capsys):
+    from nuplan_te_planner.cli import main
+
+    source, target = tmp_path / "best.pth", tmp_path / "shipped.pth"
+    torch.save(model.state_dict(), source)
+    assert main(["export-checkpoint", str(source), str(target)]) == 0
+    assert "sha256" in capsys.readouterr().out
+    stored = torch.load(target, weights_only=True)
+    assert all(v.dtype == torch.float16 for v in stored.values() if v.is_floating_point())
+    assert target.stat().st_size < 0.6 * source.stat().st_size
+    load_gameformer(target)  # verifies the digest beside it
+    assert main(["export-checkpoint", str(tmp_path / "none.pth"), str(target)]) == 2

@@ -83,7 +83,8 @@ def test_caller_mistakes_are_clear_errors(tmp_path, capsys):
 
 def test_render_draws_frames_and_the_te_plot(tmp_path):
     pytest.importorskip("matplotlib", reason="pictures need matplotlib (pip install '.[viz]')")
-    code = main(["render", "--type", "low_magnitude_speed", "--seed", "1", "--every", "7.0", "--out", str(tmp_path)])
+    args = ["render", "--type", "low_magnitude_speed", "--seed", "1", "--every", "7.0", "--checkpoint", "random"]
+    code = main([*args, "--out", str(tmp_path)])
     assert code == 0
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert "low_magnitude_speed_1_te_levels.png" in pngs and len(pngs) >= 3

@@ -60,7 +60,7 @@ def _initialized(planner: TEGameFormerPlanner, scenario: Synth14Scenario) -> TEG
 
 
 def _random_planner(**kwargs) -> TEGameFormerPlanner:
-    return TEGameFormerPlanner(config=PlannerConfig(), **kwargs)
+    return TEGameFormerPlanner(checkpoint_path="random", config=PlannerConfig(), **kwargs)
 
 
 # ---------------------------------------------------------------------------------------------- map export

@@ -51,6 +51,7 @@ def test_export_writes_files_and_skips_short_scenarios(scenario, tmp_path, caplo
     with caplog.at_level(logging.WARNING, logger="nuplan_te_planner.devkit.training_data"):
         summary = export_scenarios([scenario, Short()], str(tmp_path), stride=50)
     assert summary.samples == 3 and summary.scenarios == 2 and summary.skipped == ("short",)
+    assert export_scenarios([scenario], str(tmp_path), stride=50).existing == 3  # written before: kept
     assert "skipping scenario short" in caplog.text
     loaded = SampleSet.from_directory(str(tmp_path))
     assert len(loaded) == 3
@@ -65,8 +66,31 @@ def test_cli_exports_scenarios_chosen_by_nuplans_config(tmp_path, capsys):
     overrides = ["scenario_filter.scenario_types=[changing_lane]", "scenario_builder.first_seed=1000"]
     args = ["nuplan-dataset", "--scenario-builder", "synth14", "--scenario-filter", "synth14", "--out", out]
     assert main([*args, "--stride", "75", *overrides]) == 0
-    assert "2 samples from 1 of 1 scenarios" in capsys.readouterr().out
-    assert sorted(p.name for p in (tmp_path / "samples").glob("*.npz")) == [
+    assert "2 samples written, 0 already there, from 1 of 1 scenarios" in capsys.readouterr().out
+    names = [
         "synth14_changing_lane_changing_lane_1000_0000.npz",
         "synth14_changing_lane_changing_lane_1000_0075.npz",
     ]
+    assert sorted(p.name for p in (tmp_path / "samples").glob("*.npz")) == names
+
+
+def test_cli_export_runs_on_nuplans_worker_pool_and_skips_written_files(tmp_path, capsys):
+    from nuplan_te_planner.cli import main
+
+    out = tmp_path / "samples"
+    overrides = [
+        "scenario_filter.scenario_types=[changing_lane,stopping_with_lead]",
+        "scenario_builder.first_seed=1000",
+        "worker=single_machine_thread_pool",
+        "worker.max_workers=2",
+    ]
+    args = ["nuplan-dataset", "--scenario-builder", "synth14", "--scenario-filter", "synth14", "--out", str(out)]
+    assert main([*args, "--stride", "75", *overrides]) == 0
+    assert "4 samples written, 0 already there, from 2 of 2 scenarios" in capsys.readouterr().out
+    files = sorted(out.glob("*.npz"))
+    assert len(files) == 4 and any("stopping_with_lead" in f.name for f in files)
+    stamp = files[0].stat().st_mtime_ns
+    files[-1].unlink()
+    assert main([*args, "--stride", "75", *overrides]) == 0
+    assert "1 samples written, 3 already there, from 2 of 2 scenarios" in capsys.readouterr().out
+    assert files[0].stat().st_mtime_ns == stamp

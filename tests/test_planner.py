@@ -237,8 +237,21 @@ def test_config_is_validated():
         PlannerConfig(hybrid_horizon_s=0.5)
     with pytest.raises(ValueError, match="hybrid_horizon_s"):
         PlannerConfig(hybrid_horizon_s=8.0)
-    with pytest.raises(ValueError, match="model or a checkpoint"):
+
+
+def test_without_a_model_the_planner_loads_the_checkpoint_named_or_shipped(tmp_path, monkeypatch, model):
+    import torch
+
+    from nuplan_te_planner.model import checkpoint
+
+    monkeypatch.delenv(checkpoint.CHECKPOINT_ENV, raising=False)
+    monkeypatch.setattr(checkpoint, "SHIPPED_CHECKPOINT", tmp_path / "shipped.pth")
+    with pytest.raises(FileNotFoundError, match="none shipped"):
         TEPlanner()
+    torch.save(model.state_dict(), tmp_path / "shipped.pth")
+    shipped = TEPlanner()
+    assert all(torch.equal(a, b) for a, b in zip(shipped.model.state_dict().values(), model.state_dict().values()))
+    assert not torch.equal(next(TEPlanner(checkpoint_path="random").model.parameters()), next(model.parameters()))
 
 
 def test_emergency_stop_before_an_unavoidable_object_at_low_speed(model):

@@ -226,7 +226,7 @@ def tiny_set(tmp_path_factory) -> SampleSet:
 
 def test_training_learns_and_writes_loadable_checkpoints(tiny_set, tmp_path):
     config = TrainConfig(epochs=3, batch_size=4, learning_rate=1e-3, lr_milestones=(), seed=0)
-    logs = train(tiny_set, tiny_set, str(tmp_path), config, progress=False)
+    logs = train(tiny_set, tiny_set, str(tmp_path), config, progress=False).logs
     assert [log.epoch for log in logs] == [1, 2, 3]
     assert logs[-1].valid["loss"] < logs[0].train["loss"]
     best = min(logs, key=lambda log: log.valid["planner_ade"])
@@ -253,7 +253,7 @@ def test_training_from_a_checkpoint_continues(tiny_set, tmp_path):
 def test_cli_dataset_and_train(tmp_path, capsys):
     data, run = str(tmp_path / "data"), str(tmp_path / "run")
     assert main(["dataset", "--out", data, "--types", "changing_lane", "--seeds", "1000", "1", "--stride", "80"]) == 0
-    assert "3 samples" in capsys.readouterr().out
+    assert "3 samples written" in capsys.readouterr().out
     assert sorted(os.listdir(data))[0].startswith("changing_lane_1000_")
     args = ["train", "--train", data, "--out", run, "--epochs", "1", "--batch-size", "2", "--quiet"]
     assert main(args) == 0
@@ -315,6 +315,32 @@ def test_cli_calibrate(tmp_path, capsys):
     directory = tmp_path / "samples"
     scenario = generate("stopping_with_lead", 1000)
     write_samples(synth14_samples(scenario, [20, 80]), str(directory))
-    assert main(["calibrate", "--samples", str(directory), "--fractions", "0.5", "0.5", "--compare", "30,28"]) == 0
+    args = ["calibrate", "--checkpoint", "random", "--samples", str(directory), "--fractions", "0.5", "0.5"]
+    assert main([*args, "--compare", "30,28"]) == 0
     out = capsys.readouterr().out
     assert "thresholds [" in out and "| calibrated |" in out and "| 30,28 |" in out
+    assert "| constant velocity (one mode) |" in out and "level 2 median" in out
+
+
+def test_the_constant_velocity_baseline_by_hand():
+    from nuplan_te_planner.training.trainer import constant_velocity_metrics
+
+    t = torch.arange(1, 81) * 0.1
+    arrays = {
+        "ego_agent_past": torch.zeros(1, 21, 7),
+        "neighbor_agents_past": torch.zeros(1, 20, 21, 11),
+        "map_lanes": torch.zeros(1, 40, 50, 7),
+        "map_crosswalks": torch.zeros(1, 5, 30, 3),
+        "route_lanes": torch.zeros(1, 10, 50, 3),
+        "ego_agent_future": torch.zeros(1, 80, 3),
+        "neighbor_agents_future": torch.zeros(1, 10, 80, 3),
+    }
+    arrays["ego_agent_past"][0, -1, 3] = 3.0  # 3 m/s straight ahead
+    arrays["ego_agent_future"][0, :, 0] = 3.0 * t
+    arrays["neighbor_agents_past"][0, 0, -1, [0, 3]] = torch.tensor([5.0, 2.0])  # 5 m ahead at 2 m/s
+    arrays["neighbor_agents_future"][0, 0, :, 0] = 5.0 + 2.0 * t
+    arrays["neighbor_agents_future"][0, 0, :, 1] = 1.0  # but 1 m to the left all along
+    m = constant_velocity_metrics(SampleSet(arrays, ["hand"]))
+    assert m["planner_ade"] == pytest.approx(0.0, abs=1e-5) and m["planner_fde"] == pytest.approx(0.0, abs=1e-5)
+    assert m["predictor_ade"] == pytest.approx(1.0, abs=1e-5) and m["predictor_fde"] == pytest.approx(1.0, abs=1e-5)
+    assert m["predictor_miss_rate"] == 0.0  # 1 m final error is no miss (2 m)

@@ -4,7 +4,7 @@
 te_gameformer_test14_hard:
   _target_: nuplan_te_planner.devkit.planner.TEGameFormerPlanner
   _convert_: 'all'
-  # A GameFormer-Planner state dict. Unset: random weights (logged as a warning), for smoke runs only.
+  # A GameFormer-Planner state dict. Unset: the shipped Synth14 checkpoint (not a nuPlan model; logged); random: random weights.
   checkpoint_path: ${oc.env:TE_GAMEFORMER_CHECKPOINT,null}
   thresholds: [30.0, 25.0]
   freeze_ego: false                   # the ego's modes are the candidates: keep decoding it (see README)
@@ -17,5 +17,5 @@ te_gameformer_test14_hard:
   query_radius_m: 60.0                # lanes and crosswalks (GameFormer-Planner's map query)
   drivable_radius_m: 110.0            # drivable area and stop lines for the scorer
   repair_route: true                  # PDM-Closed's route repair at the first step (false: the route as given)
-  seed: 0                             # torch seed of the random weights when no checkpoint is set
+  seed: 0                             # torch seed of the random weights (checkpoint_path: random)
   planner_name: te_gameformer_test14_hard

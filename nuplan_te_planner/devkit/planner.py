@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from dataclasses import replace
 from typing import List, Optional, Sequence, Type
 
@@ -43,6 +44,7 @@ from nuplan_te_planner.control import VehicleParameters  # noqa: E402
 from nuplan_te_planner.devkit.route_graph import repair_nuplan_route  # noqa: E402
 from nuplan_te_planner.devkit.scene_builder import SceneBuilder  # noqa: E402
 from nuplan_te_planner.model import GameFormer  # noqa: E402
+from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT, resolve_checkpoint  # noqa: E402
 from nuplan_te_planner.planner import PlannedTrajectory, PlannerConfig, PlanReport, TEPlanner, straight_stop  # noqa: E402
 from nuplan_te_planner.route import RouteRepair  # noqa: E402
 
@@ -89,8 +91,8 @@ def to_ego_states(trajectory: PlannedTrajectory, start: TimePoint, vehicle_param
 class TEGameFormerPlanner(AbstractPlanner):
     """GameFormer + Trajectory Entropy gate + PDM-style scorer, for nuPlan's closed- and open-loop simulations.
 
-    :param checkpoint_path: a GameFormer-Planner state dict. None runs randomly initialised weights (logged as a
-        warning; for smoke runs on synthetic maps only, never for results).
+    :param checkpoint_path: a GameFormer-Planner state dict. None: ``$TE_GAMEFORMER_CHECKPOINT``, else the shipped
+        Synth14 checkpoint (logged: not a nuPlan model); ``"random"``: random weights (logged; smoke runs only).
     :param thresholds: TE gate thresholds ``[T^0, T^1]`` (None: gate off). The paper's values: Test14-random
         ``[30, 28]``; Test14-hard ``[30, 25]``, and ``[40, 30]`` for R-CLS.
     :param freeze_ego: whether the gate may freeze the ego (default False: the ego's modes are the candidates).
@@ -104,7 +106,7 @@ class TEGameFormerPlanner(AbstractPlanner):
     :param repair_route: repair the scenario's route at the first planning step (:mod:`nuplan_te_planner.route`:
         prepend the roadblocks from the ego to the route, fill gaps), as PDM-Closed does; False uses it as given,
         as GameFormer-Planner does.
-    :param seed: torch seed for the random weights when ``checkpoint_path`` is None.
+    :param seed: torch seed of the random weights (``checkpoint_path="random"``).
     :param planner_name: the name nuPlan files results under.
     :param config: a complete :class:`PlannerConfig` (Python use); the keyword settings above override its fields.
     """
@@ -222,15 +224,19 @@ class TEGameFormerPlanner(AbstractPlanner):
             self._planner.set_thresholds(self.config.thresholds)
 
     def _build_planner(self) -> TEPlanner:
-        if self.checkpoint_path:
-            return TEPlanner(checkpoint_path=self.checkpoint_path, config=self.config)
-        logger.warning(
-            "te_gameformer: no checkpoint_path given; GameFormer runs with RANDOM weights (seed %d). "
-            "Set planner.<name>.checkpoint_path to a GameFormer-Planner state dict for real results.",
-            self.seed,
-        )
-        torch.manual_seed(self.seed)
-        return TEPlanner(GameFormer().eval(), config=self.config)
+        """The checkpoint named, else ``$TE_GAMEFORMER_CHECKPOINT``, else the shipped Synth14 one (logged: it is not
+        a nuPlan model); ``random``: random weights from ``seed`` (logged)."""
+        path = resolve_checkpoint(self.checkpoint_path)
+        if path is None:
+            torch.manual_seed(self.seed)
+            return TEPlanner(GameFormer().eval(), config=self.config)
+        if os.path.abspath(path) == str(SHIPPED_CHECKPOINT):
+            logger.warning(
+                "te_gameformer: running the shipped Synth14 checkpoint (%s), trained on synthetic scenes, not on "
+                "nuPlan; set planner.<name>.checkpoint_path or TE_GAMEFORMER_CHECKPOINT to a nuPlan-trained state dict",
+                path,
+            )
+        return TEPlanner(checkpoint_path=path, config=self.config)
 
     def _stopping_trajectory(self, ego_state: EgoState) -> AbstractTrajectory:
         rear = ego_state.rear_axle

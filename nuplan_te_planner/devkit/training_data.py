@@ -7,17 +7,20 @@ feature builder; the targets are ``get_ego_future_trajectory`` / ``get_future_tr
 matched to the neighbour rows by track token.
 
 A scenario too short for 8 s of future raises ``ValueError`` from :func:`scenario_samples`; :func:`export_scenarios`
-logs it and goes on with the next scenario, and says how many it skipped. :func:`scenarios_from_config` gets the
-scenarios the way ``run_simulation`` does, from nuPlan's Hydra groups (``scenario_builder=nuplan``, a
-``scenario_filter``), so ``te-planner nuplan-dataset`` exports any nuPlan split.
+logs it and goes on with the next scenario, and says how many it skipped; it spreads the scenarios over a nuPlan
+worker pool and skips sample files already written. :func:`scenarios_from_config` gets the scenarios and the worker
+the way ``run_simulation`` does, from nuPlan's Hydra groups (``scenario_builder=nuplan``, a ``scenario_filter``,
+``worker=ray_distributed`` / ``single_machine_thread_pool`` / ``sequential``), so ``te-planner nuplan-dataset``
+exports any nuPlan split on any of nuPlan's workers.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, List, Optional, Sequence
+from typing import Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -27,6 +30,8 @@ require_devkit()
 
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario  # noqa: E402
 from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
+from nuplan.planning.utils.multithreading.worker_pool import WorkerPool  # noqa: E402
+from nuplan.planning.utils.multithreading.worker_utils import worker_map  # noqa: E402
 
 from nuplan_te_planner.devkit.scene_builder import SceneBuilder  # noqa: E402
 from nuplan_te_planner.devkit.simulation import search_path_override  # noqa: E402
@@ -87,28 +92,52 @@ def scenario_samples(
 
 @dataclass(frozen=True)
 class ExportSummary:
-    samples: int
+    samples: int  # sample files written
     scenarios: int
-    skipped: Sequence[str]
+    skipped: Sequence[str]  # scenarios that could not give samples (too little future logged)
+    existing: int = 0  # sample files that were there already (not written again)
 
 
-def export_scenarios(scenarios: Iterable[AbstractScenario], directory: str, stride: int = 5) -> ExportSummary:
+def sample_name(scenario: AbstractScenario, iteration: int) -> str:
+    """The sample file name (without ``.npz``) of ``scenario`` at ``iteration``."""
+    return f"{scenario.log_name}_{scenario.token}_{iteration:04d}"
+
+
+def _export_one(scenario: AbstractScenario, directory: str, stride: int) -> Tuple[int, int, Optional[str]]:
+    """(written, existing, skipped token or None) for one scenario; files already in ``directory`` are kept."""
+    iterations = range(0, scenario.get_number_of_iterations(), stride)
+    missing = [i for i in iterations if not os.path.isfile(os.path.join(directory, sample_name(scenario, i) + ".npz"))]
+    if not missing:
+        return 0, len(iterations), None
+    try:
+        samples = scenario_samples(scenario, missing)
+    except ValueError as error:
+        logger.warning("skipping scenario %s: %s", scenario.token, error)
+        return 0, len(iterations) - len(missing), scenario.token
+    return len(write_samples(samples, directory)), len(iterations) - len(missing), None
+
+
+def _export_chunk(tasks: List[Tuple[AbstractScenario, str, int]]) -> List[Tuple[int, int, Optional[str]]]:
+    return [_export_one(*task) for task in tasks]
+
+
+def export_scenarios(
+    scenarios: Sequence[AbstractScenario], directory: str, stride: int = 5, worker: Optional[WorkerPool] = None
+) -> ExportSummary:
     """Write every ``stride``-th iteration of each scenario as a sample file; a scenario that cannot give samples
-    (too little future logged) is logged and skipped."""
-    written, count, skipped = 0, 0, []
-    for scenario in scenarios:
-        count += 1
-        iterations = range(0, scenario.get_number_of_iterations(), stride)
-        try:
-            samples = scenario_samples(scenario, iterations)
-        except ValueError as error:
-            logger.warning("skipping scenario %s: %s", scenario.token, error)
-            skipped.append(scenario.token)
-            continue
-        written += len(write_samples(samples, directory))
+    (too little future logged) is logged and skipped. Files already in ``directory`` are not computed again (a
+    stopped export resumes).
+
+    :param worker: a nuPlan ``WorkerPool`` (``Sequential``, ``SingleMachineParallelExecutor``, ``RayDistributed``:
+        the ``worker`` Hydra group of ``run_simulation``) to spread the scenarios over; default: this process.
+    """
+    os.makedirs(directory, exist_ok=True)
+    tasks = [(scenario, directory, stride) for scenario in scenarios]
+    results = _export_chunk(tasks) if worker is None else worker_map(worker, _export_chunk, tasks)
+    skipped = tuple(token for _, _, token in results if token is not None)
     if skipped:
-        logger.warning("%d of %d scenarios skipped (see the warnings above)", len(skipped), count)
-    return ExportSummary(written, count, tuple(skipped))
+        logger.warning("%d of %d scenarios skipped (see the warnings above)", len(skipped), len(tasks))
+    return ExportSummary(sum(r[0] for r in results), len(tasks), skipped, sum(r[1] for r in results))
 
 
 def scenarios_from_config(
@@ -116,17 +145,19 @@ def scenarios_from_config(
     scenario_filter: str = "test14_random",
     output_dir: str = "results/nuplan_dataset",
     overrides: Sequence[str] = (),
-) -> List[AbstractScenario]:
+) -> Tuple[List[AbstractScenario], WorkerPool]:
     """The scenarios nuPlan's ``run_simulation`` would run for these config groups (this package's ``config/`` and
     nuPlan's own), built by the devkit's scenario builder and filter, sequentially.
 
-    :param overrides: further Hydra overrides, e.g. ``scenario_builder.data_root=/data/nuplan``.
+    :param overrides: further Hydra overrides, e.g. ``scenario_builder.data_root=/data/nuplan``, ``worker=...``
+        (default ``worker=sequential``).
+    :return: the scenarios and the worker pool of the ``worker`` group (to export with).
     """
     import nuplan.planning.script as script
     from hydra import compose, initialize_config_dir
     from nuplan.planning.script.builders.scenario_building_builder import build_scenario_builder
     from nuplan.planning.script.builders.scenario_filter_builder import build_scenario_filter
-    from nuplan.planning.utils.multithreading.worker_sequential import Sequential
+    from nuplan.planning.script.builders.worker_pool_builder import build_worker
 
     simulation_configs = Path(script.__file__).resolve().parent / "config" / "simulation"
     with initialize_config_dir(config_dir=str(simulation_configs), version_base=None):
@@ -137,7 +168,9 @@ def scenarios_from_config(
                 f"scenario_builder={scenario_builder}",
                 f"scenario_filter={scenario_filter}",
                 f"output_dir={output_dir}",
+                *([] if any(o.lstrip("+").startswith("worker=") for o in overrides) else ["worker=sequential"]),
                 *overrides,
             ],
         )
-    return build_scenario_builder(cfg).get_scenarios(build_scenario_filter(cfg.scenario_filter), Sequential())
+    worker = build_worker(cfg)
+    return build_scenario_builder(cfg).get_scenarios(build_scenario_filter(cfg.scenario_filter), worker), worker

@@ -1,9 +1,19 @@
-"""Loading GameFormer-Planner checkpoints (plain state dicts saved with ``torch.save``)."""
+"""Loading GameFormer-Planner checkpoints (plain state dicts saved with ``torch.save``), and which one to load.
+
+:func:`resolve_checkpoint` is the one place that says which weights a planner runs: an explicit path, the
+``TE_GAMEFORMER_CHECKPOINT`` environment variable, the checkpoint shipped in ``checkpoints/`` (a Synth14 model,
+see ``checkpoints/MODEL_CARD.md``), or, asked for by name (``"random"``), random weights for smoke runs.
+A ``<checkpoint>.sha256`` file beside a checkpoint is verified before it is loaded.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import os
+import pickle
 import re
+from pathlib import Path
 from typing import Dict, Mapping, Optional, Union
 
 import torch
@@ -11,17 +21,102 @@ import torch
 from nuplan_te_planner.model.gameformer import GameFormer
 from nuplan_te_planner.model.gate import GateConfig
 
+logger = logging.getLogger(__name__)
+
+#: The checkpoint shipped with the repository (Synth14 training; not a nuPlan model).
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "synth14_gameformer.pth"
+#: The checkpoint value that asks for random weights (smoke runs).
+RANDOM_WEIGHTS = "random"
+CHECKPOINT_ENV = "TE_GAMEFORMER_CHECKPOINT"
+
+
+def resolve_checkpoint(checkpoint: Optional[Union[str, os.PathLike]] = None) -> Optional[str]:
+    """The checkpoint to load: ``checkpoint`` when given, else ``$TE_GAMEFORMER_CHECKPOINT``, else the shipped one.
+
+    :return: a path, or None for random weights (only when asked for with :data:`RANDOM_WEIGHTS`, logged as a
+        warning).
+    :raises FileNotFoundError: when nothing names a checkpoint and none is shipped (an installation without
+        ``checkpoints/``): the error says how to choose one.
+    """
+    chosen = os.fspath(checkpoint) if checkpoint else os.environ.get(CHECKPOINT_ENV) or None
+    if chosen is None:
+        if not SHIPPED_CHECKPOINT.is_file():
+            raise FileNotFoundError(
+                f"no checkpoint given and none shipped at {SHIPPED_CHECKPOINT}: pass a GameFormer-Planner state dict "
+                f"(--checkpoint PATH, ${CHECKPOINT_ENV}) or {RANDOM_WEIGHTS!r} for random weights"
+            )
+        return str(SHIPPED_CHECKPOINT)
+    if chosen == RANDOM_WEIGHTS:
+        logger.warning("GameFormer runs with RANDOM weights (asked for): its modes and forecasts are noise")
+        return None
+    return chosen
+
+
+def file_sha256(path: Union[str, os.PathLike]) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def verify_sha256(path: Union[str, os.PathLike], expected: Optional[str] = None) -> None:
+    """Check ``path`` against ``expected`` or, when not given, the ``<path>.sha256`` file beside it (if any).
+
+    :raises ValueError: naming the file when the digest differs (a damaged or replaced checkpoint).
+    """
+    if expected is None:
+        sidecar = Path(os.fspath(path) + ".sha256")
+        if not sidecar.is_file():
+            return
+        expected = sidecar.read_text().split()[0] if sidecar.read_text().split() else ""
+    actual = file_sha256(path)
+    if actual != expected.strip().lower():
+        raise ValueError(
+            f"checkpoint {os.fspath(path)!r} is damaged or not the expected one: sha256 {actual}, expected {expected}"
+        )
+
+
 StateDict = Dict[str, torch.Tensor]
 
 _ENCODER_LAYER = re.compile(r"^encoder\.fusion_encoder\.layers\.(\d+)\.")
 _LEVEL = re.compile(r"^decoder\.interaction_stage\.(\d+)\.")
 
 
-def read_state_dict(path: Union[str, os.PathLike]) -> StateDict:
-    """Read a checkpoint file; accepts a plain state dict or a dict holding one under ``state_dict``/``model``."""
+def write_half_checkpoint(source: Union[str, os.PathLike], target: Union[str, os.PathLike]) -> str:
+    """Store a GameFormer state dict with its floating-point tensors in float16 (half the size; it loads into the
+    float32 model) and its sha256 in ``<target>.sha256``; returns the digest."""
+    state = read_state_dict(source)
+    architecture_of(state)  # refuse anything that is not a GameFormer state dict
+    half = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+    partial = os.fspath(target) + ".partial"
+    torch.save(half, partial)
+    os.replace(partial, target)
+    digest = file_sha256(target)
+    Path(os.fspath(target) + ".sha256").write_text(f"{digest}  {Path(target).name}\n")
+    return digest
+
+
+def read_state_dict(path: Union[str, os.PathLike], sha256: Optional[str] = None) -> StateDict:
+    """Read a checkpoint file; accepts a plain state dict or a dict holding one under ``state_dict``/``model``.
+
+    :param sha256: the expected digest; default: the ``<path>.sha256`` file beside it, if there is one.
+    :raises FileNotFoundError: no such file; ``ValueError`` (naming the path): a digest that differs, a file that is
+        empty, truncated or not a checkpoint, or one that holds no state dict of tensors.
+    """
     if not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint {os.fspath(path)!r} does not exist (see checkpoints/README.md)")
-    loaded = torch.load(path, map_location="cpu", weights_only=True)
+    verify_sha256(path, sha256)
+    try:
+        loaded = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, ValueError, OSError, AttributeError, IndexError, pickle.UnpicklingError) as error:
+        # torch.load's errors on damaged files vary (an EOF, a zip error, an unpickling error suggesting
+        # weights_only=False): say what it means, with the path
+        if isinstance(error, pickle.UnpicklingError):  # its message advises weights_only=False: not for a damaged file
+            reason = "not a file of tensors that torch.load(weights_only=True) reads"
+        else:
+            reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise ValueError(f"checkpoint {os.fspath(path)!r} is corrupt or not a checkpoint ({reason})") from error
     if isinstance(loaded, Mapping):
         for key in ("state_dict", "model_state_dict", "model"):
             inner = loaded.get(key)
@@ -58,12 +153,15 @@ def load_gameformer(
     gate: Optional[GateConfig] = None,
     ego_always_valid: bool = True,
     device: Union[str, torch.device] = "cpu",
+    sha256: Optional[str] = None,
 ) -> GameFormer:
-    """Build a :class:`GameFormer` matching a checkpoint, load it strictly and put it in eval mode.
+    """Build a float32 :class:`GameFormer` matching a checkpoint (float32 or float16), load it strictly and put it
+    in eval mode.
 
     ``encoder_layers`` / ``decoder_levels``, when given, must agree with the checkpoint (a clear error otherwise).
+    ``sha256`` (or a ``<path>.sha256`` file) is verified first.
     """
-    state_dict = read_state_dict(path)
+    state_dict = read_state_dict(path, sha256)
     arch = architecture_of(state_dict)
     for name, wanted in (("encoder_layers", encoder_layers), ("decoder_levels", decoder_levels)):
         if wanted is not None and wanted != arch[name]:

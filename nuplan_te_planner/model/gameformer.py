@@ -8,6 +8,10 @@ Differences from the official implementation, none of which changes a real agent
 * Agents and modes go through one batched call per level instead of a Python loop over agents.
 * Padding agents (among the first ``neighbors + 1`` actors) are never decoded; their outputs are zeros. In the official
   model their outputs are discarded anyway: they are masked out as keys everywhere.
+* Trailing padding is cut off each batch before the encoder (:func:`trim_padding`, ``GameFormer.trim_padding``):
+  neighbours, lanes, crosswalks and route lanes that are padding in every scene of the batch are masked keys
+  everywhere, so dropping them changes no output beyond float rounding, and a scene with 3 lanes no longer pays
+  for 40.
 * With ``ego_always_valid=True`` (default) the ego is never treated as padding. The official rule marks an actor as
   padding when its current (x, y, heading, vx, vy) sums to 0, which is exactly the case of a standing ego at the origin
   of its own frame; with no other agent near, every key of the interaction self-attention is then masked and the
@@ -32,6 +36,8 @@ from nuplan_te_planner.model.modules import (
     GMMPredictor,
     SelfTransformer,
     VectorMapEncoder,
+    actor_padding,
+    segment_padding,
     transformer_encoder_layer,
 )
 
@@ -73,7 +79,7 @@ class Encoder(nn.Module):
         b, a = neighbors.shape[:2]
         actors = torch.cat([ego[:, None, :, :5], neighbors[..., :5]], dim=1)  # (B, 1 + A, T, 5)
 
-        actors_mask = torch.eq(actors[:, :, -1].sum(-1), 0)
+        actors_mask = actor_padding(actors)
         if self.ego_always_valid:
             actors_mask[:, 0] = False
         encoded_ego = self.ego_encoder(ego)
@@ -93,6 +99,33 @@ class Encoder(nn.Module):
         for layer in self.fusion_encoder.layers:
             encoding = transformer_encoder_layer(layer, encoding, mask)
         return {"actors": actors, "encoding": encoding, "mask": mask, "route_lanes": inputs["route_lanes"]}
+
+
+def _kept_prefix(real: torch.Tensor, minimum: int) -> int:
+    """``(B, E)`` bool -> the length of the shortest prefix of the E elements that holds every real one in every
+    scene, at least ``minimum`` (at most E)."""
+    columns = torch.nonzero(real.any(dim=0))
+    last = int(columns[-1]) + 1 if len(columns) else 0
+    return min(max(last, minimum), real.shape[1])
+
+
+def trim_padding(inputs: Tensors, min_neighbors: int) -> Tensors:
+    """The model inputs without the trailing elements that are padding in every scene of the batch (views, no copy).
+
+    Padding follows the encoder's rules (:func:`~nuplan_te_planner.model.modules.actor_padding`,
+    :func:`~nuplan_te_planner.model.modules.segment_padding`; route lane 0 always counts). At least
+    ``min_neighbors`` neighbours are kept (the decoder reads that many), and at least one lane, crosswalk and route
+    lane. Padding in the middle stays: only a suffix that no scene uses can go.
+    """
+    neighbors = inputs["neighbor_agents_past"]
+    kept = dict(inputs)
+    kept["neighbor_agents_past"] = neighbors[:, : _kept_prefix(~actor_padding(neighbors), min_neighbors)]
+    for name in ("map_lanes", "map_crosswalks"):
+        polylines = inputs[name]
+        kept[name] = polylines[:, : _kept_prefix(~segment_padding(polylines).all(dim=-1), 1)]
+    route = inputs["route_lanes"]
+    kept["route_lanes"] = route[:, : _kept_prefix(~segment_padding(route).all(dim=-1), 1)]
+    return kept
 
 
 class _Packing:
@@ -381,8 +414,11 @@ class GameFormer(nn.Module):
         neighbors: int = 10,
         gate: Optional[GateConfig] = None,
         ego_always_valid: bool = True,
+        trim_padding: bool = True,
     ) -> None:
         super().__init__()
+        #: Cut each batch's trailing padding before the encoder (:func:`trim_padding`; same outputs, less work).
+        self.trim_padding = trim_padding
         self.encoder = Encoder(layers=encoder_layers, ego_always_valid=ego_always_valid)
         self.decoder = Decoder(neighbors, modalities, decoder_levels, gate)
         self.planner = NeuralPlanner()
@@ -405,6 +441,8 @@ class GameFormer(nn.Module):
         self.gate.configure(replace(self.gate.config, thresholds=None if thresholds is None else tuple(thresholds)))
 
     def forward(self, inputs: Tensors) -> Tuple[Tensors, torch.Tensor]:
+        if self.trim_padding:
+            inputs = trim_padding(inputs, self.neighbors)
         encoder_outputs = self.encoder(inputs)
         initial_state = encoder_outputs["actors"][:, 0, -1]
         decoder_outputs, env_encoding = self.decoder(encoder_outputs)

@@ -87,8 +87,20 @@ class AgentEncoder(nn.Module):
         self.motion = nn.LSTM(agent_dim, 256, 2, batch_first=True)
 
     def forward(self, history: torch.Tensor) -> torch.Tensor:
-        encoded, _ = self.motion(history)
+        if history.device.type == "cpu" and _cpu_autocast_enabled():
+            # oneDNN has no reduced-precision LSTM on CPUs without bf16 instructions: this layer stays in float32
+            with torch.autocast("cpu", enabled=False):
+                encoded, _ = self.motion(history.float())
+        else:
+            encoded, _ = self.motion(history)
         return encoded[:, -1]
+
+
+def _cpu_autocast_enabled() -> bool:
+    try:
+        return torch.is_autocast_enabled("cpu")
+    except TypeError:  # torch < 2.4
+        return torch.is_autocast_cpu_enabled()
 
 
 class VectorMapEncoder(nn.Module):
@@ -110,9 +122,21 @@ class VectorMapEncoder(nn.Module):
         encoded = self.position_encode(self.point_net(polylines))  # (B, E, P, D)
         segments = p // MAP_SEGMENT_POINTS
         encoded = encoded.reshape(b, e, segments, MAP_SEGMENT_POINTS, -1).amax(dim=3).reshape(b, e * segments, -1)
-        point_is_padding = torch.eq(polylines[..., 0], 0)
-        mask = point_is_padding.reshape(b, e, segments, MAP_SEGMENT_POINTS).any(dim=-1).reshape(b, e * segments)
-        return encoded, mask
+        return encoded, segment_padding(polylines).reshape(b, e * segments)
+
+
+def segment_padding(polylines: torch.Tensor) -> torch.Tensor:
+    """``(B, E, P, F)`` polylines -> ``(B, E, P / 10)`` bool: a segment is padding when any of its points has an x
+    coordinate of exactly 0 (GameFormer-Planner's rule)."""
+    b, e, p, _ = polylines.shape
+    point_is_padding = torch.eq(polylines[..., 0], 0)
+    return point_is_padding.reshape(b, e, p // MAP_SEGMENT_POINTS, MAP_SEGMENT_POINTS).any(dim=-1)
+
+
+def actor_padding(actors: torch.Tensor) -> torch.Tensor:
+    """``(B, A, T, >=5)`` histories -> ``(B, A)`` bool: an actor is padding when its current (x, y, heading, vx, vy)
+    sums to exactly 0 (GameFormer-Planner's rule)."""
+    return torch.eq(actors[:, :, -1, :5].sum(-1), 0)
 
 
 class FutureEncoder(nn.Module):

@@ -99,17 +99,12 @@ class TEPlannerAdapter(RunnerPlanner):
 
     @classmethod
     def build(cls, checkpoint: Optional[str] = None, config: Optional[PlannerConfig] = None, seed: int = 0):
-        """From a checkpoint, or (no checkpoint shipped) a randomly initialised GameFormer, logged as such."""
-        config = config or PlannerConfig()
-        if checkpoint:
-            return cls(TEPlanner(checkpoint_path=checkpoint, config=config))
+        """From a checkpoint (default: ``$TE_GAMEFORMER_CHECKPOINT``, else the shipped one); ``"random"``: a
+        GameFormer with random weights from ``seed``, logged as such."""
         import torch
 
-        from nuplan_te_planner.model import GameFormer
-
-        logger.warning("te_planner: no checkpoint given, GameFormer has random weights (seed %d)", seed)
-        torch.manual_seed(seed)
-        return cls(TEPlanner(GameFormer().eval(), config=config))
+        torch.manual_seed(seed)  # only random weights draw from it
+        return cls(TEPlanner(checkpoint_path=checkpoint, config=config or PlannerConfig()))
 
     def plan(self, scene: Scene, step: int) -> PlannedTrajectory:
         result = self.planner.plan(scene)

@@ -12,11 +12,12 @@ import logging
 import os
 import statistics
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 from tqdm import tqdm
 
+from nuplan_te_planner.model.checkpoint import RANDOM_WEIGHTS, resolve_checkpoint
 from nuplan_te_planner.runner.metrics import ScenarioResult, aggregate, evaluate
 from nuplan_te_planner.runner.planners import PLANNERS, ExpertReplay, IDMFollower, RunnerPlanner, TEPlannerAdapter
 from nuplan_te_planner.runner.simulation import CHALLENGES, run
@@ -93,10 +94,11 @@ def run_suite(
     """Every (scenario, challenge) pair; ``workers`` processes (1 runs in this process)."""
     if spec.name not in PLANNERS:
         raise ValueError(f"unknown planner {spec.name!r}; known: {PLANNERS}")
-    if spec.name == "te_planner":  # a bad option fails here, not in every worker
+    if spec.name == "te_planner":  # a bad option or checkpoint fails here, not in every worker
         spec.planner_config()
-    if spec.checkpoint and not os.path.isfile(spec.checkpoint):  # fail here, not in every worker
-        raise FileNotFoundError(f"checkpoint {spec.checkpoint!r} does not exist (see checkpoints/README.md)")
+        spec = replace(spec, checkpoint=resolve_checkpoint(spec.checkpoint) or RANDOM_WEIGHTS)
+        if spec.checkpoint != RANDOM_WEIGHTS and not os.path.isfile(spec.checkpoint):
+            raise FileNotFoundError(f"checkpoint {spec.checkpoint!r} does not exist (see checkpoints/README.md)")
     names = sorted(FAMILIES) if types is None else list(types)
     unknown = set(names) - set(FAMILIES)
     if unknown:

@@ -19,7 +19,7 @@ import torch
 
 from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.model import GameFormer
-from nuplan_te_planner.training.samples import SampleSet
+from nuplan_te_planner.training.samples import iterate_batches
 
 
 @dataclass(frozen=True)
@@ -31,17 +31,17 @@ class Calibration:
     candidates: Tuple[int, ...]
 
 
-def _forward(model: GameFormer, samples: SampleSet, batch_size: int) -> List[dict]:
+def _forward(model: GameFormer, samples: torch.utils.data.Dataset, batch_size: int) -> List[dict]:
     outputs = []
+    device = next(model.parameters()).device
     with torch.no_grad():
-        for start in range(0, len(samples), batch_size):
-            batch = {k: samples.arrays[k][start : start + batch_size] for k in INPUT_NAMES}
-            outputs.append(model(batch)[0])
+        for batch in iterate_batches(samples, batch_size):
+            outputs.append(model({k: batch[k].to(device) for k in INPUT_NAMES})[0])
     return outputs
 
 
 def calibrate_thresholds(
-    model: GameFormer, samples: SampleSet, fractions: Sequence[float], batch_size: int = 32
+    model: GameFormer, samples: torch.utils.data.Dataset, fractions: Sequence[float], batch_size: int = 32
 ) -> Calibration:
     """Thresholds ``(T^0, ..., T^{K-1})`` for ``model`` (its other gate settings kept) from ``samples``.
 
@@ -85,3 +85,31 @@ def calibrate_thresholds(
     finally:
         model.set_gate(original)
     return Calibration(tuple(chosen), tuple(shares), tuple(counts))
+
+
+def entropy_per_level(model: GameFormer, samples: torch.utils.data.Dataset, batch_size: int = 32) -> List[dict]:
+    """Per game level, the TE of the real neighbours with the gate off (the paper's figure 1): ``median``, ``mean``
+    and ``count``. ``model``'s own gate is left as it was."""
+    original = model.gate.config
+    model.eval()
+    model.set_gate(replace(original, thresholds=None))
+    try:
+        outputs = _forward(model, samples, batch_size)
+    finally:
+        model.set_gate(original)
+    rows = []
+    for k in range(model.decoder.levels + 1):
+        values = []
+        for out in outputs:
+            neighbors = out["agent_valid"].clone()
+            neighbors[:, 0] = False
+            values.append(out[f"level_{k}_entropy"][neighbors].double())
+        te = torch.cat(values)
+        rows.append(
+            {
+                "median": float(te.median()) if len(te) else math.nan,
+                "mean": float(te.mean()) if len(te) else math.nan,
+                "count": int(len(te)),
+            }
+        )
+    return rows

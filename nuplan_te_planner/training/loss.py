@@ -21,7 +21,7 @@ them; it is zero for any controls within the bounds, so it leaves the optimum of
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -30,6 +30,34 @@ from nuplan_te_planner.model.gameformer import MAX_PLAN_ACCELERATION_MPS2, MAX_P
 
 LOG_SIGMA_RANGE = (-2.0, 2.0)
 SCORE_LABEL_SMOOTHING = 0.2
+
+
+@dataclass(frozen=True)
+class MeanParts:
+    """A mean kept as its sum and its count, so that the count can be pooled over data-parallel processes before
+    dividing (each process then holds its share of the global batch's mean)."""
+
+    total: torch.Tensor
+    count: torch.Tensor
+
+    def mean(self, count: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``total / count`` (this batch's own count unless a pooled one is given; a count of 0 divides by 1)."""
+        return self.total / (self.count if count is None else count).clamp(min=1.0)
+
+
+@dataclass(frozen=True)
+class CountPool:
+    """How a batch's means are normalised. One process (the default): by the batch's own counts. ``P``
+    data-parallel processes, each holding a share of the global batch: ``reduce`` sums a vector of counts over the
+    processes and every share is multiplied by ``P``; DDP averages the gradients over the processes, so each
+    gradient is then the global batch's, whatever the shares' sizes."""
+
+    reduce: Optional[Callable[[torch.Tensor], torch.Tensor]] = None
+    processes: int = 1
+
+
+#: One process: every batch normalised by its own counts.
+ONE_PROCESS = CountPool()
 
 
 @dataclass(frozen=True)
@@ -56,6 +84,34 @@ def best_modes(trajectories: torch.Tensor, truth: torch.Tensor, observed: torch.
     return mean.argmin(dim=-1)
 
 
+def _imitation_parts(
+    trajectories: torch.Tensor,
+    scores: torch.Tensor,
+    truth: torch.Tensor,
+    observed: torch.Tensor,
+    mask_unobserved: bool,
+) -> Tuple[MeanParts, MeanParts, torch.Tensor]:
+    """One level's Gaussian NLL of the best mode and the score cross-entropy as sums and counts, and the best modes."""
+    b, n = trajectories.shape[:2]
+    if not mask_unobserved:  # GameFormer-Planner: unobserved predictions are zeroed and still averaged
+        trajectories = trajectories * observed[:, :, None, :, None].to(trajectories.dtype)
+    best = best_modes(trajectories, truth, observed)
+    chosen = trajectories[torch.arange(b)[:, None], torch.arange(n)[None, :], best]  # (B, N, T, 4)
+    log_sigma = chosen[..., 2:4].clamp(*LOG_SIGMA_RANGE)
+    error = (truth[..., :2] - chosen[..., :2]) / torch.exp(log_sigma)
+    nll = log_sigma.sum(-1) + 0.5 * error.square().sum(-1)  # (B, N, T)
+    ce = F.cross_entropy(scores.permute(0, 2, 1), best, label_smoothing=SCORE_LABEL_SMOOTHING, reduction="none")
+    if mask_unobserved:
+        weight = observed.to(nll.dtype)
+        agent_observed = observed.any(-1).to(ce.dtype)  # (B, N)
+        gaussian = MeanParts((nll * weight).sum(), weight.sum())
+        score = MeanParts((ce * agent_observed).sum(), agent_observed.sum())
+    else:
+        gaussian = MeanParts(nll.sum(), nll.new_tensor(float(nll.numel())))
+        score = MeanParts((ce * truth[:, :, 0, 0].ne(0)).sum(), ce.new_tensor(float(ce.numel())))
+    return gaussian, score, best
+
+
 def imitation_loss(
     trajectories: torch.Tensor,
     scores: torch.Tensor,
@@ -69,24 +125,8 @@ def imitation_loss(
     :param scores: ``(B, N, M)`` mode logits. :param truth: ``(B, N, T, >=2)``. :param observed: ``(B, N, T)``.
     :return: the loss and the ``(B, N)`` best modes.
     """
-    b, n = trajectories.shape[:2]
-    if not mask_unobserved:  # GameFormer-Planner: unobserved predictions are zeroed and still averaged
-        trajectories = trajectories * observed[:, :, None, :, None].to(trajectories.dtype)
-    best = best_modes(trajectories, truth, observed)
-    chosen = trajectories[torch.arange(b)[:, None], torch.arange(n)[None, :], best]  # (B, N, T, 4)
-    log_sigma = chosen[..., 2:4].clamp(*LOG_SIGMA_RANGE)
-    error = (truth[..., :2] - chosen[..., :2]) / torch.exp(log_sigma)
-    nll = log_sigma.sum(-1) + 0.5 * error.square().sum(-1)  # (B, N, T)
-    agent_observed = observed.any(-1)  # (B, N)
-    ce = F.cross_entropy(scores.permute(0, 2, 1), best, label_smoothing=SCORE_LABEL_SMOOTHING, reduction="none")
-    if mask_unobserved:
-        weight = observed.float()
-        gaussian = (nll * weight).sum() / weight.sum().clamp(min=1.0)
-        score = (ce * agent_observed).sum() / agent_observed.sum().clamp(min=1)
-    else:
-        gaussian = nll.mean()
-        score = (ce * truth[:, :, 0, 0].ne(0)).mean()
-    return gaussian + score, best
+    gaussian, score, best = _imitation_parts(trajectories, scores, truth, observed, mask_unobserved)
+    return gaussian.mean() + score.mean(), best
 
 
 def planning_loss(plan: torch.Tensor, ego_future: torch.Tensor) -> torch.Tensor:
@@ -113,36 +153,56 @@ def gameformer_loss(
     neighbor_future: torch.Tensor,
     mask_unobserved: bool = True,
     control_bound_weight: float = 0.0,
+    pool: CountPool = ONE_PROCESS,
 ) -> Tuple[LossTerms, torch.Tensor]:
     """Sum over game levels of :func:`imitation_loss` plus :func:`planning_loss`, plus ``control_bound_weight`` times
-    :func:`control_bound_loss` of ``outputs["plan_controls"]``.
+    :func:`control_bound_loss` of ``outputs["plan_controls"]``. Computed in float32 whatever the outputs' dtype.
 
     :param outputs: the decoder outputs (``level_{k}_interactions`` / ``level_{k}_scores``, ``N = 1 + neighbours``;
         ``plan_controls`` when ``control_bound_weight`` > 0).
     :param neighbor_future: ``(B, >= N - 1, T, 3)``; rows beyond the decoded neighbours are ignored.
+    :param pool: how the means are normalised (:class:`CountPool`; data-parallel training pools the counts).
     :return: the loss terms and the last level's ``(B, N)`` best modes.
     """
     levels = sorted(int(k.split("_")[1]) for k in outputs if k.startswith("level_") and k.endswith("_interactions"))
     if not levels:
         raise ValueError("the outputs hold no level_{k}_interactions")
+    if control_bound_weight and "plan_controls" not in outputs:
+        raise ValueError("control_bound_weight > 0 needs the model's raw plan_controls among the outputs")
+    plan = plan.float()
     n = outputs[f"level_{levels[0]}_interactions"].shape[1]
-    truth = torch.cat([ego_future[:, None], neighbor_future[:, : n - 1]], dim=1)  # (B, N, T, 3)
+    truth = torch.cat([ego_future[:, None], neighbor_future[:, : n - 1]], dim=1).float()  # (B, N, T, 3)
     observed = observed_mask(truth)
     observed[:, 0] = True  # the ego's logged future is always there (it may stand at its own origin)
-    per_level = []
+    parts: List[MeanParts] = []
     best = None
     for k in levels:
-        loss, best = imitation_loss(
-            outputs[f"level_{k}_interactions"], outputs[f"level_{k}_scores"], truth, observed, mask_unobserved
+        gaussian, score, best = _imitation_parts(
+            outputs[f"level_{k}_interactions"].float(),
+            outputs[f"level_{k}_scores"].float(),
+            truth,
+            observed,
+            mask_unobserved,
         )
-        per_level.append(loss)
+        parts += [gaussian, score]
+    parts.append(MeanParts(F.smooth_l1_loss(plan, ego_future, reduction="sum"), plan.new_tensor(float(plan.numel()))))
+    final = plan[:, -1]
+    parts.append(
+        MeanParts(F.smooth_l1_loss(final, ego_future[:, -1], reduction="sum"), plan.new_tensor(float(final.numel())))
+    )
+    if control_bound_weight:
+        excess = F.relu(control_excess(outputs["plan_controls"].float())).sum(-1)  # (B, T)
+        parts.append(MeanParts(excess.sum(), excess.new_tensor(float(excess.numel()))))
+    counts = torch.stack([p.count for p in parts])
+    if pool.reduce is not None:
+        counts = pool.reduce(counts.detach())
+    means = [p.mean(c) * pool.processes for p, c in zip(parts, counts)]
+    per_level = tuple(means[2 * i] + means[2 * i + 1] for i in range(len(levels)))
     imitation = torch.stack(per_level).sum()
-    planning = planning_loss(plan, ego_future)
+    planning = means[2 * len(levels)] + means[2 * len(levels) + 1]
     total = imitation + planning
     control_bound = plan.new_zeros(())
     if control_bound_weight:
-        if "plan_controls" not in outputs:
-            raise ValueError("control_bound_weight > 0 needs the model's raw plan_controls among the outputs")
-        control_bound = control_bound_loss(outputs["plan_controls"])
+        control_bound = means[-1]
         total = total + control_bound_weight * control_bound
-    return LossTerms(total, imitation, planning, tuple(per_level), control_bound), best
+    return LossTerms(total, imitation, planning, per_level, control_bound), best

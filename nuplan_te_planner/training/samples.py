@@ -24,10 +24,11 @@ from __future__ import annotations
 import glob
 import os
 from dataclasses import dataclass
-from typing import Dict, Iterable, List, Mapping, Optional, Sequence
+from typing import Dict, Iterable, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES, FeatureBuilder, GameFormerFeatures
@@ -150,21 +151,138 @@ def synth14_sample_steps(scenario: Scenario, stride: int = 5) -> List[int]:
     return list(range(20, len(scenario.time_s) - TARGET_STEPS, stride))
 
 
+@dataclass(frozen=True)
+class ExportCount:
+    """What an export did: sample files written, and files that were there already (not written again)."""
+
+    written: int
+    existing: int
+
+
+def _export_scenario(task: Tuple[str, int, int, str]) -> ExportCount:
+    from nuplan_te_planner.scenarios.families import generate
+
+    name, seed, stride, directory = task
+    scenario = generate(name, seed)
+    steps = synth14_sample_steps(scenario, stride)
+    missing = [s for s in steps if not os.path.isfile(os.path.join(directory, f"{scenario.token}_{s:04d}.npz"))]
+    written = len(write_samples(synth14_samples(scenario, missing), directory)) if missing else 0
+    return ExportCount(written, len(steps) - len(missing))
+
+
+def export_synth14(
+    types: Sequence[str],
+    seeds: Sequence[int],
+    directory: str,
+    stride: int = 5,
+    workers: int = 1,
+    progress: bool = False,
+) -> ExportCount:
+    """Write the samples of every (type, seed) Synth14 scenario (every ``stride``-th log step) to ``directory``,
+    over ``workers`` processes; sample files already there are kept and not computed again (a stopped export
+    resumes). Files are named ``<type>_<seed>_<step>.npz`` whatever the number of workers."""
+    os.makedirs(directory, exist_ok=True)
+    tasks = [(name, seed, stride, directory) for name in types for seed in seeds]
+    counts: List[ExportCount] = []
+    bar = tqdm(total=len(tasks), unit="scenario", disable=not progress)
+    if workers <= 1:
+        for task in tasks:
+            counts.append(_export_scenario(task))
+            bar.update()
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers) as pool:
+            for count in pool.map(_export_scenario, tasks, chunksize=4):
+                counts.append(count)
+                bar.update()
+    bar.close()
+    return ExportCount(sum(c.written for c in counts), sum(c.existing for c in counts))
+
+
 # ------------------------------------------------------------------------------------------------ storage
 def write_samples(samples: Iterable[TrainingSample], directory: str) -> List[str]:
-    """One compressed ``<name>.npz`` per sample with GameFormer-Planner's keys; returns the paths."""
+    """One compressed ``<name>.npz`` per sample with GameFormer-Planner's keys; returns the paths.
+
+    Each file is written under a temporary name and renamed when complete, so an interrupted export never leaves a
+    truncated ``.npz`` behind (a resumed export skips the files that exist).
+    """
     os.makedirs(directory, exist_ok=True)
     paths = []
     for sample in samples:
         path = os.path.join(directory, f"{sample.name}.npz")
         arrays = {FILE_KEY_OF_INPUT.get(k, k): v for k, v in sample.arrays.items()}
-        np.savez_compressed(path, **arrays)
+        partial = path + ".partial"
+        with open(partial, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(partial, path)
         paths.append(path)
     return paths
 
 
+_KEY_OF = {**FILE_KEY_OF_INPUT, **{k: k for k in TARGET_KEYS}}
+
+
+def sample_paths(directory: str) -> List[str]:
+    """The ``*.npz`` sample files of ``directory``, sorted by name.
+
+    :raises FileNotFoundError: when the directory holds no sample.
+    """
+    paths = sorted(glob.glob(os.path.join(directory, "*.npz")))
+    if not paths:
+        raise FileNotFoundError(f"no training samples (*.npz) in {directory!r}")
+    return paths
+
+
+def read_sample(path: str, neighbors: Optional[int] = None) -> Dict[str, np.ndarray]:
+    """One sample file -> float32 arrays keyed by :data:`INPUT_NAMES` and the two target names.
+
+    :param neighbors: keep only the first rows of ``neighbor_agents_future`` (GameFormer trains on the first 10).
+    :raises KeyError: when the file lacks a key; ``ValueError`` (naming the file) when it cannot be read.
+    """
+    try:
+        with np.load(path) as data:
+            missing = [key for key in _KEY_OF.values() if key not in data]
+            if missing:
+                raise KeyError(f"{path} lacks {missing}")
+            arrays = {name: np.asarray(data[key], dtype=np.float32) for name, key in _KEY_OF.items()}
+    except (OSError, ValueError, EOFError) as error:  # zip / npy errors of a damaged file
+        raise ValueError(f"sample file {path!r} is corrupt or not a sample: {error}") from error
+    if neighbors is not None:
+        arrays["neighbor_agents_future"] = arrays["neighbor_agents_future"][:neighbors]
+    return arrays
+
+
+class SampleFiles(torch.utils.data.Dataset):
+    """Sample files read one at a time when indexed (for torch's ``DataLoader``, with worker processes): memory does
+    not grow with the number of files. ``set[i]`` is a dict of float32 tensors, as :class:`SampleSet`'s."""
+
+    def __init__(self, paths: Sequence[str], neighbors: Optional[int] = None) -> None:
+        if not len(paths):
+            raise FileNotFoundError("no training samples given")
+        # one numpy array of strings instead of a list: forked DataLoader workers do not copy it by touching refcounts
+        self.paths = np.array([os.fspath(p) for p in paths])
+        self.neighbors = neighbors
+
+    @classmethod
+    def from_directory(cls, directory: str, neighbors: Optional[int] = None) -> SampleFiles:
+        """Every ``*.npz`` of ``directory`` (sorted by name); see :func:`read_sample` for ``neighbors``."""
+        return cls(sample_paths(directory), neighbors)
+
+    @property
+    def names(self) -> List[str]:
+        return [os.path.splitext(os.path.basename(str(p)))[0] for p in self.paths]
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
+        return {k: torch.from_numpy(v) for k, v in read_sample(str(self.paths[index]), self.neighbors).items()}
+
+
 class SampleSet(torch.utils.data.Dataset):
-    """A directory of sample files held in memory as stacked float32 tensors (about 90 kB per sample).
+    """A directory of sample files held in memory as stacked float32 tensors (about 100 kB per sample; for small
+    sets: :class:`SampleFiles` streams them).
 
     ``set[i]`` is a dict of the five model inputs (keyed by :data:`INPUT_NAMES`) and the two targets.
     """
@@ -183,21 +301,9 @@ class SampleSet(torch.utils.data.Dataset):
         :param neighbors: keep only the first rows of ``neighbor_agents_future`` (GameFormer trains on the first 10).
         :raises FileNotFoundError: when the directory holds no sample; ``KeyError`` when a file lacks a key.
         """
-        paths = sorted(glob.glob(os.path.join(directory, "*.npz")))
-        if not paths:
-            raise FileNotFoundError(f"no training samples (*.npz) in {directory!r}")
-        columns: Dict[str, List[np.ndarray]] = {k: [] for k in (*INPUT_NAMES, *TARGET_KEYS)}
-        key_of = {**FILE_KEY_OF_INPUT, **{k: k for k in TARGET_KEYS}}
-        for path in paths:
-            with np.load(path) as data:
-                missing = [key_of[k] for k in columns if key_of[k] not in data]
-                if missing:
-                    raise KeyError(f"{path} lacks {missing}")
-                for k in columns:
-                    columns[k].append(np.asarray(data[key_of[k]], dtype=np.float32))
-        arrays = {k: torch.from_numpy(np.stack(v)) for k, v in columns.items()}
-        if neighbors is not None:
-            arrays["neighbor_agents_future"] = arrays["neighbor_agents_future"][:, :neighbors]
+        paths = sample_paths(directory)
+        samples = [read_sample(path, neighbors) for path in paths]
+        arrays = {k: torch.from_numpy(np.stack([sample[k] for sample in samples])) for k in _KEY_OF}
         return cls(arrays, [os.path.splitext(os.path.basename(p))[0] for p in paths])
 
     def __len__(self) -> int:
@@ -205,3 +311,41 @@ class SampleSet(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
         return {k: v[index] for k, v in self.arrays.items()}
+
+
+def iterate_batches(
+    dataset: torch.utils.data.Dataset, batch_size: int, workers: int = 0, pin_memory: bool = False
+) -> Iterator[Dict[str, torch.Tensor]]:
+    """The samples of ``dataset`` in order, as dicts of stacked tensors of ``batch_size`` (the last may be smaller).
+
+    A :class:`SampleSet` is sliced in memory; any other dataset is read by a ``DataLoader`` with ``workers``.
+    """
+    if isinstance(dataset, SampleSet):
+        for start in range(0, len(dataset), batch_size):
+            yield {k: v[start : start + batch_size] for k, v in dataset.arrays.items()}
+        return
+    # a generator of its own: a DataLoader draws its workers' seed from it, and must leave the global RNG (the
+    # training's dropout stream) alone
+    yield from torch.utils.data.DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=False,
+        num_workers=workers,
+        pin_memory=pin_memory,
+        generator=torch.Generator().manual_seed(0),
+    )
+
+
+def _token_counts(neighbors_past: torch.Tensor, lanes: torch.Tensor, crosswalks: torch.Tensor) -> torch.Tensor:
+    from nuplan_te_planner.model.modules import actor_padding, segment_padding
+
+    real_segments = (~segment_padding(lanes)).sum(dim=(1, 2)) + (~segment_padding(crosswalks)).sum(dim=(1, 2))
+    return (~actor_padding(neighbors_past)).sum(dim=1) + real_segments
+
+
+def sample_token_counts(dataset: torch.utils.data.Dataset, workers: int = 0) -> torch.Tensor:
+    """``(len(dataset),)`` the scene tokens of each sample that the model's padding trim keeps: real neighbours,
+    lane segments and crosswalk segments (for ordering batches by size, ``TrainConfig.bucket_batches``)."""
+    keys = ("neighbor_agents_past", "map_lanes", "map_crosswalks")
+    counts = [_token_counts(*(batch[k] for k in keys)) for batch in iterate_batches(dataset, 256, workers)]
+    return torch.cat(counts)

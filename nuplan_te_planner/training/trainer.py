@@ -1,9 +1,27 @@
 """Training GameFormer by imitation (``te-planner train``), with GameFormer-Planner's recipe as the defaults.
 
-AdamW (lr 1e-4), batch 32, gradient norm clipped at 5, the learning rate halved after epochs 10, 12, 14, 16 and 18,
-the model trained with the gate off (the TE gate is an inference-time device). Every epoch writes a plain state dict
-(``epoch_<k>.pth``, loadable by :func:`~nuplan_te_planner.model.load_gameformer` and by GameFormer-Planner),
-``best.pth`` (lowest validation planner ADE) and a row of ``train_log.csv``.
+AdamW (lr 1e-4), batch 32, gradient norm clipped at 5, the learning rate halved after epochs 10, 12, 14, 16 and 18
+(optionally after a linear warm-up, :func:`learning_rate_at`), the model trained with the gate off (the TE gate is an
+inference-time device). Every epoch writes a plain state dict (``epoch_<k>.pth``, loadable by
+:func:`~nuplan_te_planner.model.load_gameformer` and by GameFormer-Planner), ``best.pth`` (lowest validation planner
+ADE) and a row of ``train_log.csv``.
+
+What a long run needs:
+
+* any map-style dataset, read through torch's ``DataLoader`` (``workers`` processes, pinned memory on GPUs):
+  :class:`~nuplan_te_planner.training.samples.SampleFiles` streams sample files, memory does not grow with them;
+* the batch order of epoch ``e`` is a seeded permutation of ``(seed, e)`` (:func:`epoch_order`), so any step of any
+  epoch can be found again;
+* ``train_state.pt``, written at every epoch end, every ``checkpoint_every_steps`` and when ``max_minutes`` is up:
+  model, optimizer, schedule, gradient scaler, every process's RNG states, epoch, step and position in the epoch, the
+  running sums of the epoch's metrics. ``train(..., resume=True)`` continues from it to the same weights as a run
+  that never stopped;
+* ``precision`` "bf16" / "fp16" (``torch.autocast``; fp16 with a gradient scaler), "auto" (bf16 where the GPU has
+  it, else fp16; 32 on CPUs);
+* several processes (``torchrun``, :mod:`~nuplan_te_planner.training.distributed`): DistributedDataParallel, each
+  process a share of every global batch of ``batch_size``, loss means normalised by the global batch's counts (so
+  the gradient is the one of a single process with the whole batch), logging, validation and files on rank 0;
+* ``validate_every_steps``: the learning curve, a row of ``curve.csv`` every N steps.
 
 Metrics, on the last game level's best modes: planner ADE / FDE [m] and heading errors AHE / FHE [rad] of the plan
 head against the logged ego future; predictor ADE / FDE [m] of the neighbours' best modes over their observed steps.
@@ -11,24 +29,39 @@ head against the logged ego future; predictor ADE / FDE [m] of the neighbours' b
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import hashlib
 import logging
 import math
 import os
+import random
+import signal
+import threading
 import time
-from dataclasses import asdict, dataclass, field
-from typing import Dict, List, Optional, Sequence
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Dict, Iterator, List, Optional, Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
 from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.model import GameFormer, load_gameformer
-from nuplan_te_planner.training.loss import control_excess, gameformer_loss, observed_mask
-from nuplan_te_planner.training.samples import SampleSet
+from nuplan_te_planner.training.distributed import Processes
+from nuplan_te_planner.training.loss import ONE_PROCESS, CountPool, control_excess, gameformer_loss, observed_mask
+from nuplan_te_planner.training.samples import iterate_batches, sample_token_counts
 
 logger = logging.getLogger(__name__)
+
+PRECISIONS = ("32", "bf16", "fp16", "auto")
+#: Settings a resumed run may change (how the run is carried out, not what it computes).
+RESUMABLE_CHANGES = ("epochs", "workers", "threads", "checkpoint_every_steps", "validate_every_steps", "trim_padding")
+STATE_FILE = "train_state.pt"
+#: A neighbour's best mode misses when its final error exceeds this [m] (the miss rate of motion forecasting).
+MISS_THRESHOLD_M = 2.0
+_STATE_FORMAT = 1
 
 
 @dataclass(frozen=True)
@@ -36,12 +69,13 @@ class TrainConfig:
     """Training settings (GameFormer-Planner's defaults)."""
 
     epochs: int = 20
-    batch_size: int = 32
+    batch_size: int = 32  # the global batch: with P processes each takes batch_size / P samples of it
     learning_rate: float = 1e-4
     weight_decay: float = 0.01  # AdamW's default, as GameFormer-Planner leaves it
     grad_clip_norm: float = 5.0
     lr_milestones: Sequence[int] = (10, 12, 14, 16, 18)
     lr_gamma: float = 0.5
+    warmup_steps: int = 0  # linear learning-rate warm-up over the first optimizer steps (0: none, as the original)
     seed: int = 3407
     device: str = "cpu"
     encoder_layers: int = 3
@@ -51,6 +85,21 @@ class TrainConfig:
     control_bound_weight: float = 0.0  # weight of the penalty on plan controls beyond their clamp (0: as the original)
     zero_init_plan_output: bool = False  # fresh models: plan head's last layer zero, i.e. start at constant velocity
     max_steps_per_epoch: Optional[int] = None  # cap (smoke runs); None = the whole training set each epoch
+    precision: str = "32"  # one of PRECISIONS
+    dropout: Optional[float] = None  # every dropout of the model set to this (None: the model's 0.1)
+    workers: int = 0  # DataLoader worker processes (0: read in the training process)
+    threads: Optional[int] = None  # torch intra-op threads (None: torch's default, the cores)
+    checkpoint_every_steps: Optional[int] = None  # also save the training state every K steps
+    validate_every_steps: Optional[int] = None  # a curve.csv row every N steps (validation set needed)
+    bucket_batches: int = 0  # batches of similar-size samples, sorted within windows of this many (0: plain order)
+    trim_padding: bool = True  # the model cuts each batch's trailing padding (same outputs; False: the padded model)
+
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.batch_size < 1 or self.epochs < 1:
+            raise ValueError(f"batch_size and epochs must be positive, got {self.batch_size} and {self.epochs}")
+        object.__setattr__(self, "lr_milestones", tuple(int(m) for m in self.lr_milestones))
 
 
 @dataclass
@@ -60,12 +109,44 @@ class EpochLog:
     seconds: float
     train: Dict[str, float] = field(default_factory=dict)
     valid: Dict[str, float] = field(default_factory=dict)
+    step: int = 0  # optimizer steps after this epoch, all epochs
+    samples: int = 0  # training samples seen after this epoch, all epochs
 
     def row(self) -> Dict[str, float]:
-        out: Dict[str, float] = {"epoch": self.epoch, "lr": self.learning_rate, "seconds": round(self.seconds, 1)}
+        out: Dict[str, float] = {
+            "epoch": self.epoch,
+            "step": self.step,
+            "samples": self.samples,
+            "lr": self.learning_rate,
+            "seconds": round(self.seconds, 1),
+        }
         out.update({f"train_{k}": v for k, v in self.train.items()})
         out.update({f"valid_{k}": v for k, v in self.valid.items()})
         return out
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` did: a log per finished epoch (earlier pieces of a resumed run included), and whether the
+    run reached its last epoch (False: stopped by ``max_minutes``; resume it)."""
+
+    logs: List[EpochLog]
+    finished: bool
+    step: int
+    samples: int
+
+
+@dataclass
+class _Progress:
+    """Where a run stands (saved in the training state)."""
+
+    epoch: int = 1  # the epoch in progress
+    step_in_epoch: int = 0  # its steps done
+    step: int = 0  # optimizer steps, all epochs
+    samples: int = 0
+    best_ade: float = math.inf
+    epoch_seconds: float = 0.0  # time spent in the epoch in progress, earlier pieces included
+    totals: Dict[str, float] = field(default_factory=dict)  # the epoch's running metric sums (this process)
 
 
 def zero_plan_output(model: GameFormer) -> None:
@@ -76,6 +157,84 @@ def zero_plan_output(model: GameFormer) -> None:
     with torch.no_grad():
         output_layer.weight.zero_()
         output_layer.bias.zero_()
+
+
+def set_dropout(model: nn.Module, p: float) -> None:
+    """Every dropout of ``model`` (``nn.Dropout`` layers and the attention layers' own) set to probability ``p``."""
+    for module in model.modules():
+        if isinstance(module, nn.Dropout):
+            module.p = p
+        elif isinstance(module, nn.MultiheadAttention):
+            module.dropout = p
+
+
+def learning_rate_at(config: TrainConfig, epoch: int, step: int) -> float:
+    """The learning rate of optimizer step ``step`` (0-based, all epochs) in ``epoch`` (1-based): the base rate,
+    times ``lr_gamma`` for every milestone epoch already finished (GameFormer-Planner's MultiStepLR), times a linear
+    warm-up ``(step + 1) / warmup_steps`` over the first ``warmup_steps`` steps. A function of the position alone,
+    so a resumed run needs no scheduler state."""
+    decays = sum(1 for milestone in config.lr_milestones if epoch > milestone)
+    warmup = min(1.0, (step + 1) / config.warmup_steps) if config.warmup_steps else 1.0
+    return config.learning_rate * config.lr_gamma**decays * warmup
+
+
+def _generator(*key: int) -> torch.Generator:
+    state = np.random.SeedSequence(list(key)).generate_state(2, dtype=np.uint32)
+    return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
+
+
+def epoch_order(
+    size: int,
+    seed: int,
+    epoch: int,
+    sample_sizes: Optional[torch.Tensor] = None,
+    batch_size: int = 32,
+    bucket_batches: int = 0,
+) -> torch.Tensor:
+    """The sample order of ``epoch`` (1-based): a permutation of ``range(size)`` seeded by ``(seed, epoch)`` alone.
+
+    With ``bucket_batches`` B > 1 and ``sample_sizes`` (one number per sample, e.g. :func:`sample_token_counts`),
+    batches hold samples of similar size, so that the model's padding trim cuts each batch to its own scenes: the
+    permutation is cut into windows of ``B * batch_size`` samples, each window sorted by size and cut into batches,
+    and the batches of a window shuffled (a partial last batch stays last).
+    """
+    order = torch.randperm(size, generator=_generator(seed, epoch))
+    if bucket_batches <= 1 or sample_sizes is None:
+        return order
+    window = bucket_batches * batch_size
+    pieces = []
+    for w, start in enumerate(range(0, size, window)):
+        members = order[start : start + window]
+        members = members[torch.argsort(sample_sizes[members], stable=True)]
+        batches = list(torch.split(members, batch_size))
+        full = len(batches) - (len(batches[-1]) < batch_size)
+        shuffled = torch.randperm(full, generator=_generator(seed, epoch, w + 1)).tolist()
+        pieces += [batches[i] for i in shuffled] + batches[full:]
+    return torch.cat(pieces)
+
+
+class EpochBatches(torch.utils.data.Sampler):
+    """This process's batches of one epoch, from step ``start`` on: global batch ``s`` is
+    ``order[s * batch_size : (s + 1) * batch_size]``, cut into ``world_size`` consecutive shares (this process takes
+    share ``rank``). A last global batch smaller than ``world_size`` is dropped (a share would be empty)."""
+
+    def __init__(
+        self, order: torch.Tensor, batch_size: int, steps: int, start: int = 0, rank: int = 0, world_size: int = 1
+    ) -> None:
+        self.order, self.batch_size, self.rank, self.world_size = order, batch_size, rank, world_size
+        self.stop = steps if len(order) - (steps - 1) * batch_size >= world_size else steps - 1
+        self.start = min(start, self.stop)
+
+    def global_batch(self, step: int) -> torch.Tensor:
+        return self.order[step * self.batch_size : (step + 1) * self.batch_size]
+
+    def __iter__(self) -> Iterator[List[int]]:
+        for step in range(self.start, self.stop):
+            share = torch.tensor_split(self.global_batch(step), self.world_size)[self.rank]
+            yield share.tolist()
+
+    def __len__(self) -> int:
+        return self.stop - self.start
 
 
 def motion_metrics(
@@ -91,6 +250,7 @@ def motion_metrics(
 
     Sums and counts, so that batches can be pooled: the values are totals, ``*_n`` the counts.
     """
+    plan, last_level = plan.float(), last_level.float()
     plan_error = torch.linalg.norm(plan[..., :2] - ego_future[..., :2], dim=-1)  # (B, T)
     heading_error = wrap_angle(plan[..., 2] - ego_future[..., 2]).abs()
     b, n = best.shape
@@ -99,6 +259,7 @@ def motion_metrics(
     observed = observed_mask(truth)
     error = torch.linalg.norm(chosen - truth[..., :2], dim=-1)
     final = observed[..., -1]
+    missed = (error[..., -1] > MISS_THRESHOLD_M) & final
     out = {
         "planner_ade": float(plan_error.mean(-1).sum()),
         "planner_fde": float(plan_error[:, -1].sum()),
@@ -109,20 +270,28 @@ def motion_metrics(
         "predictor_ade_n": float(observed.sum()),
         "predictor_fde": float((error[..., -1] * final).sum()),
         "predictor_fde_n": float(final.sum()),
+        "predictor_miss": float(missed.sum()),  # counted over predictor_fde_n
     }
     if controls is not None:
-        out["plan_clamped"] = float((control_excess(controls) > 0).sum())
+        out["plan_clamped"] = float((control_excess(controls.float()) > 0).sum())
         out["plan_clamped_n"] = float(controls.numel())
     return out
 
 
-def _pool(parts: List[Dict[str, float]], losses: List[float], weights: List[int]) -> Dict[str, float]:
-    total = {k: sum(p[k] for p in parts) for k in parts[0]}
-    out = {"loss": sum(loss * w for loss, w in zip(losses, weights)) / max(sum(weights), 1)}
+def _add(totals: Dict[str, float], values: Dict[str, float]) -> None:
+    for k, v in values.items():
+        totals[k] = totals.get(k, 0.0) + v
+
+
+def _pool(total: Dict[str, float]) -> Dict[str, float]:
+    """Summed :func:`motion_metrics` (and ``loss`` / ``loss_n``) -> the means."""
+    out = {"loss": total["loss"] / max(total["loss_n"], 1.0)} if "loss" in total else {}
     for name in ("planner_ade", "planner_fde", "planner_ahe", "planner_fhe"):
         out[name] = total[name] / max(total["planner_n"], 1.0)
     out["predictor_ade"] = total["predictor_ade"] / max(total["predictor_ade_n"], 1.0)
     out["predictor_fde"] = total["predictor_fde"] / max(total["predictor_fde_n"], 1.0)
+    if "predictor_miss" in total:
+        out["predictor_miss_rate"] = total["predictor_miss"] / max(total["predictor_fde_n"], 1.0)
     if "plan_clamped" in total:
         out["plan_clamped"] = total["plan_clamped"] / max(total["plan_clamped_n"], 1.0)
     if "agent_decodes" in total:  # evaluation: agent-decodes per scene, all game levels (the gate's work)
@@ -130,11 +299,18 @@ def _pool(parts: List[Dict[str, float]], losses: List[float], weights: List[int]
     return {k: round(v, 5) for k, v in out.items()}
 
 
-def _batch(samples: SampleSet, index: torch.Tensor, device: torch.device) -> Dict[str, torch.Tensor]:
-    return {k: v[index].to(device) for k, v in samples.arrays.items()}
+def _to_device(batch: Dict[str, torch.Tensor], device: torch.device) -> Dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
-def _step(model: GameFormer, batch: Dict[str, torch.Tensor], mask_unobserved: bool, control_bound_weight: float):
+def _step(
+    model: nn.Module,
+    levels: int,
+    batch: Dict[str, torch.Tensor],
+    mask_unobserved: bool,
+    control_bound_weight: float,
+    pool: CountPool = ONE_PROCESS,
+):
     outputs, plan = model({k: batch[k] for k in INPUT_NAMES})
     terms, best = gameformer_loss(
         outputs,
@@ -143,136 +319,490 @@ def _step(model: GameFormer, batch: Dict[str, torch.Tensor], mask_unobserved: bo
         batch["neighbor_agents_future"],
         mask_unobserved,
         control_bound_weight,
+        pool,
     )
-    last = outputs[f"level_{model.decoder.levels}_interactions"]
-    return terms, plan, last, best, outputs
+    return terms, plan, outputs[f"level_{levels}_interactions"], best, outputs
+
+
+def _batch_metrics(batch, plan, last, best, outputs) -> Dict[str, float]:
+    return motion_metrics(
+        plan.detach(),
+        last.detach(),
+        best,
+        batch["ego_agent_future"],
+        batch["neighbor_agents_future"],
+        outputs["plan_controls"].detach(),
+    )
 
 
 def evaluate(
     model: GameFormer,
-    samples: SampleSet,
+    samples: torch.utils.data.Dataset,
     batch_size: int = 32,
     mask_unobserved: bool = True,
     control_bound_weight: float = 0.0,
-):
+    workers: int = 0,
+) -> Dict[str, float]:
     """Loss, motion metrics and agent-decodes per scene of ``model`` (eval mode, no gradients, its gate as
-    configured) over ``samples``."""
+    configured) over ``samples`` (any dataset of sample dicts: :class:`SampleSet`, :class:`SampleFiles`)."""
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
-    parts, losses, weights = [], [], []
+    totals: Dict[str, float] = {}
     with torch.no_grad():
-        for start in range(0, len(samples), batch_size):
-            index = torch.arange(start, min(start + batch_size, len(samples)))
-            batch = _batch(samples, index, device)
-            terms, plan, last, best, outputs = _step(model, batch, mask_unobserved, control_bound_weight)
-            metrics = motion_metrics(
-                plan,
-                last,
-                best,
-                batch["ego_agent_future"],
-                batch["neighbor_agents_future"],
-                outputs["plan_controls"],
+        for batch in iterate_batches(samples, batch_size, workers, pin_memory=device.type == "cuda"):
+            batch = _to_device(batch, device)
+            terms, plan, last, best, outputs = _step(
+                model, model.decoder.levels, batch, mask_unobserved, control_bound_weight
             )
+            metrics = _batch_metrics(batch, plan, last, best, outputs)
             metrics["agent_decodes"] = float(outputs["agent_decodes"].sum())
-            parts.append(metrics)
-            losses.append(float(terms.total))
-            weights.append(len(index))
+            n = len(batch["ego_agent_future"])
+            metrics.update(loss=float(terms.total) * n, loss_n=float(n))
+            _add(totals, metrics)
     model.train(was_training)
-    return _pool(parts, losses, weights)
+    return _pool(totals)
+
+
+def constant_velocity_metrics(samples: torch.utils.data.Dataset, batch_size: int = 256) -> Dict[str, float]:
+    """:func:`evaluate`'s motion metrics of the constant-velocity baseline on ``samples``: every agent keeps its
+    current velocity (ego frame) for 8 s, the ego along its current heading; one mode each."""
+    totals: Dict[str, float] = {}
+    t = torch.arange(1, 81, dtype=torch.float32) * 0.1  # s
+    for batch in iterate_batches(samples, batch_size):
+        ego, neighbors = batch["ego_agent_past"][:, -1], batch["neighbor_agents_past"][:, :, -1]
+        n = batch["neighbor_agents_future"].shape[1]
+        plan = torch.zeros(len(ego), 80, 3)
+        plan[..., 0], plan[..., 1] = ego[:, None, 3] * t, ego[:, None, 4] * t  # body frame = ego frame now
+        agents = torch.zeros(len(ego), 1 + n, 1, 80, 2)
+        agents[:, 1:, 0] = neighbors[:, :n, None, :2] + neighbors[:, :n, None, 3:5] * t[:, None]
+        best = torch.zeros(len(ego), 1 + n, dtype=torch.long)
+        _add(totals, motion_metrics(plan, agents, best, batch["ego_agent_future"], batch["neighbor_agents_future"]))
+    return _pool(totals)
+
+
+def autocast_dtype(precision: str, device: torch.device) -> Optional[torch.dtype]:
+    """The autocast dtype of a precision setting on ``device`` (None: float32, no autocast)."""
+    if precision == "auto":
+        if device.type != "cuda":
+            return None
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return {"32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
+
+
+def _grad_scaler(device: torch.device, enabled: bool):
+    if hasattr(torch, "amp") and hasattr(torch.amp, "GradScaler"):
+        return torch.amp.GradScaler(device.type, enabled=enabled)
+    return torch.cuda.amp.GradScaler(enabled=enabled and device.type == "cuda")  # torch < 2.3
+
+
+def _rng_state(device: torch.device) -> Dict[str, Any]:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _set_rng_state(state: Dict[str, Any], device: torch.device) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and device.type == "cuda":
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
+def _dataset_digest(dataset: torch.utils.data.Dataset) -> str:
+    names = getattr(dataset, "names", None)
+    text = "\n".join(names) if names is not None else str(len(dataset))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+class _StopSignal:
+    """SIGTERM / SIGINT during training (a cluster's pre-emption, Ctrl-C): finish the step, save the training state,
+    return (resumable). Only the main thread can take signals; elsewhere nothing is installed."""
+
+    def __init__(self) -> None:
+        self.received = False
+        self._previous: Dict[int, Any] = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.received:  # a second signal: do as before
+            previous = self._previous.get(signum)
+            if callable(previous):
+                previous(signum, frame)
+            raise KeyboardInterrupt
+        logger.warning("signal %d: stopping after this step with the training state saved", signum)
+        self.received = True
+
+    def __enter__(self) -> _StopSignal:
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
+
+
+def _sample_sizes(dataset: torch.utils.data.Dataset, digest: str, out_dir: str, workers: int) -> torch.Tensor:
+    """:func:`sample_token_counts` of the training set, kept in the run directory (a resumed piece reads them)."""
+    path = os.path.join(out_dir, "sample_sizes.pt")
+    if os.path.isfile(path):
+        saved = torch.load(path, weights_only=True)
+        if saved["digest"] == digest:
+            return saved["sizes"]
+    sizes = sample_token_counts(dataset, workers)
+    _save_atomic({"digest": digest, "sizes": sizes}, path)
+    return sizes
+
+
+def _save_atomic(obj: Any, path: str) -> None:
+    partial = path + ".partial"
+    torch.save(obj, partial)
+    os.replace(partial, path)
+
+
+def _check_resumable(saved: Dict[str, Any], config: TrainConfig, digest: str, path: str) -> None:
+    old = TrainConfig(**saved["config"])
+    changed = [f.name for f in fields(TrainConfig) if getattr(old, f.name) != getattr(config, f.name)]
+    refused = [name for name in changed if name not in RESUMABLE_CHANGES]
+    if refused:
+        settings = ", ".join(f"{n}={getattr(old, n)!r}" for n in refused)
+        allowed = ", ".join(RESUMABLE_CHANGES)
+        raise ValueError(f"{path}: the run was started with {settings}; a resumed run may change only {allowed}")
+    if saved["train_digest"] != digest:
+        raise ValueError(f"{path}: the training set is not the one the run was started with")
 
 
 def train(
-    train_set: SampleSet,
-    valid_set: Optional[SampleSet],
+    train_set: torch.utils.data.Dataset,
+    valid_set: Optional[torch.utils.data.Dataset],
     out_dir: str,
     config: TrainConfig = TrainConfig(),
     init_checkpoint: Optional[str] = None,
     progress: bool = True,
-) -> List[EpochLog]:
-    """Train and write checkpoints and the log under ``out_dir``; returns one :class:`EpochLog` per epoch.
+    resume: bool = False,
+    max_minutes: Optional[float] = None,
+    stop_after_steps: Optional[int] = None,
+) -> TrainResult:
+    """Train and write checkpoints, the training state and the logs under ``out_dir``.
 
+    :param train_set: any dataset of sample dicts (:class:`SampleFiles` streams files, :class:`SampleSet` holds
+        them in memory).
     :param init_checkpoint: a state dict to start from (fine-tuning); default: fresh weights from ``config.seed``.
-    :raises ValueError: on an empty training set or a non-finite loss (the step's inputs are logged first).
+    :param resume: continue the run whose ``train_state.pt`` is in ``out_dir`` (its settings, but for
+        :data:`RESUMABLE_CHANGES`, must be ``config``'s).
+    :param max_minutes: stop at the first step boundary after this many minutes of this call, with the training
+        state saved (``finished`` False in the result).
+    :param stop_after_steps: stop so after this many steps of this call.
+    :raises ValueError: on an empty training set, a non-finite loss (the step's samples are named), or a run that
+        cannot be resumed with these settings; ``FileNotFoundError`` when there is no state to resume.
     """
     if len(train_set) == 0:
         raise ValueError("the training set is empty")
+    started = time.perf_counter()
+    processes = Processes.from_environment(config.device)
+    try:
+        with _StopSignal() as stop_signal:
+            return _train(
+                stop_signal,
+                train_set,
+                valid_set,
+                out_dir,
+                config,
+                init_checkpoint,
+                progress,
+                resume,
+                max_minutes,
+                stop_after_steps,
+                started,
+                processes,
+            )
+    finally:
+        processes.close()
+
+
+def _train(
+    stop_signal,
+    train_set,
+    valid_set,
+    out_dir,
+    config,
+    init_checkpoint,
+    progress,
+    resume,
+    max_minutes,
+    stop_after_steps,
+    started,
+    processes,
+):
+    device = processes.device(config.device)
+    if len(train_set) < processes.world_size:
+        raise ValueError(f"{len(train_set)} training samples cannot be shared by {processes.world_size} processes")
+    if config.batch_size % processes.world_size:
+        raise ValueError(f"batch_size {config.batch_size} is not a multiple of the {processes.world_size} processes")
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    main_process = processes.is_main
+    progress = progress and main_process
     os.makedirs(out_dir, exist_ok=True)
+    state_path = os.path.join(out_dir, STATE_FILE)
+    digest = _dataset_digest(train_set)
+
     torch.manual_seed(config.seed)
-    device = torch.device(config.device)
-    if init_checkpoint:
+    if init_checkpoint and not resume:
         model = load_gameformer(init_checkpoint, device=device)
         if config.zero_init_plan_output:
             logger.warning("zero_init_plan_output is for fresh models: ignored when fine-tuning %s", init_checkpoint)
     else:
         model = GameFormer(config.encoder_layers, config.decoder_levels, neighbors=config.neighbors).to(device)
-        if config.zero_init_plan_output:
+        if config.zero_init_plan_output and not resume:
             zero_plan_output(model)
+    if processes.distributed:  # the same initial weights everywhere, then each process its own dropout stream
+        torch.manual_seed(config.seed * 1000 + processes.rank + 1)
+    if config.dropout is not None:
+        set_dropout(model, config.dropout)
+    model.trim_padding = config.trim_padding
     model.set_gate(None)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(config.lr_milestones), config.lr_gamma)
-    generator = torch.Generator().manual_seed(config.seed)
+    dtype = autocast_dtype(config.precision, device)
+    scaler = _grad_scaler(device, dtype == torch.float16)
+    run = _Progress()
+    logs: List[EpochLog] = []
+
+    if resume:
+        if not os.path.isfile(state_path):
+            raise FileNotFoundError(f"no training state to resume in {out_dir!r} (expected {STATE_FILE})")
+        saved = torch.load(state_path, map_location=device, weights_only=False)
+        _check_resumable(saved, config, digest, state_path)
+        model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        scaler.load_state_dict(saved["scaler"])
+        run = _Progress(**saved["progress"])
+        if processes.rank < len(saved["processes"]) and len(saved["processes"]) == processes.world_size:
+            own = saved["processes"][processes.rank]
+            _set_rng_state(own["rng"], device)
+            run.totals = own["totals"]
+        else:
+            logger.warning(
+                "resumed with %d processes, saved with %d: RNG streams start anew",
+                processes.world_size,
+                len(saved["processes"]),
+            )
+            run.totals = {}
+        logs = [EpochLog(**log) for log in saved["logs"]]
+        if progress:
+            print(f"resumed {out_dir} at epoch {run.epoch} step {run.step_in_epoch} ({run.step} steps)", flush=True)
+        if main_process:  # rows a hard stop wrote after the saved state would come again
+            _keep_rows(os.path.join(out_dir, "curve.csv"), lambda row: int(row["step"]) <= run.step)
+            _keep_rows(os.path.join(out_dir, "train_log.csv"), lambda row: int(row["epoch"]) < run.epoch)
+    elif main_process:
+        for name in ("curve.csv", "train_log.csv"):
+            if os.path.isfile(os.path.join(out_dir, name)):
+                os.remove(os.path.join(out_dir, name))
+        with open(os.path.join(out_dir, "train_config.txt"), "w") as f:
+            f.write(
+                f"{asdict(config)}\ntrain samples {len(train_set)}, valid samples {len(valid_set or [])}\n"
+                f"processes {processes.world_size}\n"
+            )
+
+    raw_model = model
+    if processes.distributed:
+        model = nn.parallel.DistributedDataParallel(
+            model,
+            device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=True,  # a batch without neighbours leaves the agent LSTM unused
+            broadcast_buffers=False,  # the model's buffers are constants
+        )
+    pool = CountPool(processes.sum, processes.world_size) if processes.distributed else ONE_PROCESS
     steps = math.ceil(len(train_set) / config.batch_size)
     if config.max_steps_per_epoch is not None:
         steps = min(steps, config.max_steps_per_epoch)
-    logs: List[EpochLog] = []
-    best_ade = math.inf
-    with open(os.path.join(out_dir, "train_config.txt"), "w") as f:
-        f.write(f"{asdict(config)}\ntrain samples {len(train_set)}, valid samples {len(valid_set or [])}\n")
-    for epoch in range(1, config.epochs + 1):
-        start_time = time.perf_counter()
-        order = torch.randperm(len(train_set), generator=generator)
-        parts, losses, weights = [], [], []
-        for step in range(steps):
-            index = order[step * config.batch_size : (step + 1) * config.batch_size]
-            batch = _batch(train_set, index, device)
-            terms, plan, last, best, outputs = _step(model, batch, config.mask_unobserved, config.control_bound_weight)
-            if not torch.isfinite(terms.total):
-                raise ValueError(
-                    f"non-finite loss at epoch {epoch} step {step} (samples {[train_set.names[int(i)] for i in index]})"
-                )
-            optimizer.zero_grad(set_to_none=True)
-            terms.total.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
-            optimizer.step()
-            with torch.no_grad():
-                parts.append(
-                    motion_metrics(
-                        plan.detach(),
-                        last.detach(),
-                        best,
-                        batch["ego_agent_future"],
-                        batch["neighbor_agents_future"],
-                        outputs["plan_controls"].detach(),
-                    )
-                )
-            losses.append(float(terms.total.detach()))
-            weights.append(len(index))
-            if progress and (step + 1) % 20 == 0:
-                print(f"epoch {epoch} step {step + 1}/{steps} loss {sum(losses[-20:]) / 20:.4f}", flush=True)
-        log = EpochLog(epoch, optimizer.param_groups[0]["lr"], 0.0, train=_pool(parts, losses, weights))
-        if valid_set is not None and len(valid_set):
-            log.valid = evaluate(
-                model, valid_set, config.batch_size, config.mask_unobserved, config.control_bound_weight
+    levels = raw_model.decoder.levels
+
+    def save_state() -> None:
+        shares = processes.gather({"rng": _rng_state(device), "totals": dict(run.totals)})
+        if main_process:
+            _save_atomic(
+                {
+                    "format": _STATE_FORMAT,
+                    "config": asdict(config),
+                    "train_digest": digest,
+                    "model": raw_model.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "scaler": scaler.state_dict(),
+                    "progress": {**asdict(run), "totals": {}},
+                    "processes": shares,
+                    "logs": [asdict(log) for log in logs],
+                },
+                state_path,
             )
-        scheduler.step()
-        log.seconds = time.perf_counter() - start_time
+        processes.barrier()
+
+    def validate_curve() -> None:
+        if main_process:
+            metrics = evaluate(
+                raw_model,
+                valid_set,
+                config.batch_size,
+                config.mask_unobserved,
+                config.control_bound_weight,
+                config.workers,
+            )
+            row = {
+                "step": run.step,
+                "samples": run.samples,
+                "epoch": run.epoch,
+                "lr": optimizer.param_groups[0]["lr"],
+                "seconds": round(time.perf_counter() - started, 1),
+            }
+            row.update({f"valid_{k}": v for k, v in metrics.items()})
+            _append_csv(os.path.join(out_dir, "curve.csv"), row)
+            if progress:
+                print(f"step {run.step}: {row}", flush=True)
+        processes.barrier()
+
+    budget_s = None if max_minutes is None else 60.0 * max_minutes
+    sample_sizes = _sample_sizes(train_set, digest, out_dir, config.workers) if config.bucket_batches > 1 else None
+    steps_this_call = 0
+    while run.epoch <= config.epochs:
+        epoch_start = time.perf_counter() - run.epoch_seconds
+        sampler = EpochBatches(
+            epoch_order(len(train_set), config.seed, run.epoch, sample_sizes, config.batch_size, config.bucket_batches),
+            config.batch_size,
+            steps,
+            run.step_in_epoch,
+            processes.rank,
+            processes.world_size,
+        )
+        loader = torch.utils.data.DataLoader(
+            train_set,
+            batch_sampler=sampler,
+            num_workers=config.workers,
+            pin_memory=device.type == "cuda",
+            generator=torch.Generator().manual_seed(config.seed),  # leaves the global RNG (dropout) alone
+        )
+        recent: List[float] = []
+        piece_start = time.perf_counter()
+        for batch in loader:
+            step = run.step_in_epoch
+            global_size = len(sampler.global_batch(step))
+            batch = _to_device(batch, device)
+            autocast = torch.autocast(device.type, dtype=dtype) if dtype else contextlib.nullcontext()
+            with autocast:
+                terms, plan, last, best, outputs = _step(
+                    model, levels, batch, config.mask_unobserved, config.control_bound_weight, pool
+                )
+            if not torch.isfinite(terms.total) and dtype != torch.float16:  # fp16: the scaler skips such steps
+                names = getattr(train_set, "names", None)
+                index = sampler.global_batch(step).tolist()
+                raise ValueError(
+                    f"non-finite loss at epoch {run.epoch} step {step} "
+                    f"(samples {[names[i] for i in index] if names is not None else index})"
+                )
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate_at(config, run.epoch, run.step)
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(terms.total).backward()
+            scaler.unscale_(optimizer)
+            nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
+            scaler.step(optimizer)
+            scaler.update()
+            with torch.no_grad():
+                metrics = _batch_metrics(batch, plan, last, best, outputs)
+            # the process's loss is its share of the global mean times the processes (CountPool): weight it so
+            # that the sums over processes give the global batch's loss
+            share = global_size / processes.world_size
+            metrics.update(loss=float(terms.total.detach()) * share, loss_n=share)
+            _add(run.totals, metrics)
+            recent.append(float(terms.total.detach()))
+            run.step_in_epoch += 1
+            run.step += 1
+            run.samples += global_size
+            if progress and run.step_in_epoch % 20 == 0:
+                rate = len(recent) * config.batch_size / max(time.perf_counter() - piece_start, 1e-9)
+                print(
+                    f"epoch {run.epoch} step {run.step_in_epoch}/{sampler.stop} loss "
+                    f"{sum(recent[-20:]) / len(recent[-20:]):.4f} ({rate:.1f} samples/s)",
+                    flush=True,
+                )
+            if config.validate_every_steps and valid_set is not None and run.step % config.validate_every_steps == 0:
+                validate_curve()
+            steps_this_call += 1
+            out_of_time = (
+                (stop_after_steps is not None and steps_this_call >= stop_after_steps)
+                or (budget_s is not None and time.perf_counter() - started >= budget_s)
+                or stop_signal.received
+            )
+            if processes.distributed:  # every process stops at the same step
+                out_of_time = processes.any(out_of_time, device)
+            if out_of_time or (config.checkpoint_every_steps and run.step % config.checkpoint_every_steps == 0):
+                run.epoch_seconds = time.perf_counter() - epoch_start
+                save_state()
+            if out_of_time:
+                if progress:
+                    print(
+                        f"stopped after {steps_this_call} steps at epoch {run.epoch} step {run.step_in_epoch} "
+                        f"({run.step} steps); continue with --resume {out_dir}",
+                        flush=True,
+                    )
+                return TrainResult(logs, False, run.step, run.samples)
+        # end of the epoch: pooled metrics, validation, the epoch's files
+        names = sorted(run.totals)
+        pooled = processes.sum(torch.tensor([run.totals[k] for k in names], dtype=torch.float64, device=device))
+        log = EpochLog(
+            run.epoch,
+            optimizer.param_groups[0]["lr"],
+            0.0,
+            train=_pool(dict(zip(names, pooled.tolist()))),
+            step=run.step,
+            samples=run.samples,
+        )
+        if main_process and valid_set is not None and len(valid_set):
+            log.valid = evaluate(
+                raw_model,
+                valid_set,
+                config.batch_size,
+                config.mask_unobserved,
+                config.control_bound_weight,
+                config.workers,
+            )
+        log.seconds = time.perf_counter() - epoch_start
         logs.append(log)
-        state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-        torch.save(state, os.path.join(out_dir, f"epoch_{epoch}.pth"))
-        ade = (log.valid or log.train)["planner_ade"]
-        if ade < best_ade:
-            best_ade = ade
-            torch.save(state, os.path.join(out_dir, "best.pth"))
-        _append_csv(os.path.join(out_dir, "train_log.csv"), log.row(), first=epoch == 1)
-        if progress:
-            print(f"epoch {epoch}: {log.row()}", flush=True)
-    return logs
+        if main_process:
+            weights = {k: v.detach().cpu() for k, v in raw_model.state_dict().items()}
+            torch.save(weights, os.path.join(out_dir, f"epoch_{run.epoch}.pth"))
+            ade = (log.valid or log.train)["planner_ade"]
+            if ade < run.best_ade:
+                run.best_ade = ade
+                torch.save(weights, os.path.join(out_dir, "best.pth"))
+            _append_csv(os.path.join(out_dir, "train_log.csv"), log.row())
+            if progress:
+                print(f"epoch {run.epoch}: {log.row()}", flush=True)
+        run = replace(run, epoch=run.epoch + 1, step_in_epoch=0, epoch_seconds=0.0, totals={})
+        save_state()
+    return TrainResult(logs, True, run.step, run.samples)
 
 
-def _append_csv(path: str, row: Dict[str, float], first: bool) -> None:
-    with open(path, "w" if first else "a", newline="") as f:
+def _keep_rows(path: str, keep) -> None:
+    """Rewrite a CSV file with the rows for which ``keep(row)`` holds."""
+    if not os.path.isfile(path):
+        return
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        header, rows = reader.fieldnames, [row for row in reader if keep(row)]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=header or [])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _append_csv(path: str, row: Dict[str, float]) -> None:
+    """Append ``row`` to a CSV file, with a header when the file is new."""
+    first = not os.path.isfile(path)
+    with open(path, "a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(row))
         if first:
             writer.writeheader()
