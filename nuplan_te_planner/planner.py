@@ -48,7 +48,8 @@ from nuplan_te_planner.features import FeatureBuilder, FeatureConfig
 from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
 from nuplan_te_planner.model.checkpoint import resolve_checkpoint
 from nuplan_te_planner.model.modules import FUTURE_DT_S, FUTURE_STEPS
-from nuplan_te_planner.scene import AgentsHistory, Scene
+from nuplan_te_planner.sanitize import sanitize_scene
+from nuplan_te_planner.scene import Scene
 from nuplan_te_planner.scoring import (
     FORECAST_MODES,
     CandidateScorer,
@@ -239,39 +240,6 @@ class PlanReport:
 class PlanResult:
     trajectory: PlannedTrajectory
     report: PlanReport
-
-
-def sanitize_scene(scene: Scene) -> Tuple[Scene, List[str]]:
-    """Drop agents whose current state is not finite; mark non-finite past samples unobserved.
-
-    :raises ValueError: if the ego's current pose or velocity is not finite (a caller's mistake).
-    """
-    ego = scene.ego
-    if not (np.isfinite(ego.current_pose).all() and np.isfinite(ego.velocity_body[-1]).all()):
-        raise ValueError("the ego's current pose or velocity is not finite; the planner cannot start from it")
-    agents = scene.agents
-    messages: List[str] = []
-    if len(agents) == 0:
-        return scene, messages
-    sample_ok = (
-        np.isfinite(agents.pose).all(-1) & np.isfinite(agents.velocity).all(-1) & np.isfinite(agents.size).all(-1)
-    )
-    observed = agents.observed & sample_ok
-    keep = observed[-1] | ~agents.observed[-1]  # drop only agents present now with a broken state
-    dropped = [agents.track_tokens[i] for i in np.flatnonzero(~keep)]
-    if dropped:
-        messages.append(f"dropped agents with a non-finite current state: {dropped}")
-    if not (observed == agents.observed).all() or dropped:
-        clean = AgentsHistory(
-            tuple(agents.track_tokens[i] for i in np.flatnonzero(keep)),
-            agents.agent_type[keep],
-            observed[:, keep],
-            np.where(observed[..., None], agents.pose, 0.0)[:, keep],
-            np.where(observed[..., None], agents.velocity, 0.0)[:, keep],
-            np.where(observed[..., None], agents.size, 0.0)[:, keep],
-        )
-        scene = Scene(scene.ego, clean, scene.map, scene.route_roadblock_ids, scene.iteration)
-    return scene, messages
 
 
 def _ego_state(scene: Scene, vehicle: VehicleParameters, bicycle: BicycleConfig) -> EgoDynamicState:

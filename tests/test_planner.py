@@ -298,3 +298,13 @@ def test_every_forecast_mode_plans_a_safe_trajectory_and_reports_its_forecasts(m
     assert_safe_trajectory(result, scene)
     modes = {"weighted": 6, "hedged": 2}[forecast_mode]
     assert result.report.forecast_pose.shape[1] == modes
+
+
+def test_an_agent_overlapping_the_ego_now_is_ignored_as_nuplan_does(model):
+    """nuPlan counts a track's collision once, from its first overlap: an agent the ego already overlaps (noisy
+    tracked boxes do) is no collision for any candidate, so the ego drives on along the free lane."""
+    scene = make_scene(ego_speed_mps=8.0, agents=[AgentSpec(3.0, 0.5, 0.3, 0.0)])  # standing, on the ego's bumper
+    result = TEPlanner(model, config=RULES).plan(scene)
+    assert_safe_trajectory(result, scene)
+    assert result.report.decision == "scored", result.report.reasons
+    assert result.trajectory.pose[-1, 0] - scene.ego.current_pose[0] > 30.0

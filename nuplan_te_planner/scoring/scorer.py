@@ -274,7 +274,7 @@ class CandidateScorer:
         hit = polygons_overlap(corners[ci, ti], agent_corners[ai, mi, ti])
         overlap = np.zeros_like(near)
         overlap[ci[hit], ti[hit], ai[hit], mi[hit]] = True
-        already = overlap[:, 0]  # (C, A, M): overlapping now -> ignored
+        already = overlap[:, 0].copy()  # (C, A, M): overlapping now -> ignored (a copy: the next line clears [:, 0])
         overlap[:, 0] = False
         overlap &= ~already[:, None]
         any_hit = overlap.any(axis=1)
