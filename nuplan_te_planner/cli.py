@@ -163,6 +163,8 @@ def _train(args: argparse.Namespace) -> int:
             raise FileNotFoundError(f"{args.resume!r} is not a training run (no run.json)")
         with open(run_file) as f:
             run = json.load(f)
+        if args.lr_milestones is not None:  # a new schedule for the epochs to come (the trainer checks the past)
+            workflow["lr_milestones"] = tuple(args.lr_milestones)
         config = TrainConfig(**{**run["config"], **{k: v for k, v in workflow.items() if v is not None}})
         out, train_dir, valid_dir, init = args.resume, run["train"], run["valid"], run["init"]
     else:
@@ -172,8 +174,9 @@ def _train(args: argparse.Namespace) -> int:
         config = TrainConfig(
             batch_size=args.batch_size,
             learning_rate=args.lr,
-            lr_milestones=tuple(args.lr_milestones),
+            lr_milestones=defaults["lr_milestones"] if args.lr_milestones is None else tuple(args.lr_milestones),
             warmup_steps=args.warmup_steps,
+            head_lr_scale=args.head_lr_scale,
             bucket_batches=args.bucket_batches,
             seed=args.seed,
             device=args.device,
@@ -372,8 +375,20 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--epochs", type=int, default=None, help="default 20; with --resume: extend the run")
     tr.add_argument("--batch-size", type=int, default=32)
     tr.add_argument("--lr", type=float, default=1e-4)
-    tr.add_argument("--lr-milestones", type=int, nargs="*", default=[10, 12, 14, 16, 18])
+    tr.add_argument(
+        "--lr-milestones",
+        type=int,
+        nargs="*",
+        default=None,
+        help="epochs after which the rate is halved (default 10 12 14 16 18); with --resume: a new schedule ahead",
+    )
     tr.add_argument("--warmup-steps", type=int, default=0, help="linear learning-rate warm-up (default: none)")
+    tr.add_argument(
+        "--head-lr-scale",
+        type=float,
+        default=1.0,
+        help="learning-rate factor of the Gaussian heads' output layers (default 1, as GameFormer-Planner)",
+    )
     tr.add_argument("--max-steps-per-epoch", type=int, default=None)
     tr.add_argument(
         "--bucket-batches",

@@ -172,9 +172,23 @@ def test_resume_refuses_other_settings_or_data_and_a_missing_state(sample_dir, t
         train(SampleFiles(files.paths[:-1], 10), None, str(tmp_path), config, progress=False, resume=True)
     with pytest.raises(FileNotFoundError, match="no training state"):
         train(files, None, str(tmp_path / "nothing"), config, progress=False, resume=True)
+    with pytest.raises(ValueError, match="lr_milestones"):  # a decay after epoch 0 would rewrite the steps taken
+        train(
+            files,
+            None,
+            str(tmp_path),
+            TrainConfig(epochs=1, batch_size=6, seed=0, lr_milestones=(0,)),
+            progress=False,
+            resume=True,
+        )
     extended = train(
-        files, None, str(tmp_path), TrainConfig(epochs=2, batch_size=6, seed=0), progress=False, resume=True
-    )  # more epochs: allowed
+        files,
+        None,
+        str(tmp_path),
+        TrainConfig(epochs=2, batch_size=6, seed=0, lr_milestones=(1,)),
+        progress=False,
+        resume=True,
+    )  # more epochs and a decay after the first: allowed
     assert extended.finished and [log.epoch for log in extended.logs] == [1, 2]
 
 

@@ -76,6 +76,7 @@ class TrainConfig:
     lr_milestones: Sequence[int] = (10, 12, 14, 16, 18)
     lr_gamma: float = 0.5
     warmup_steps: int = 0  # linear learning-rate warm-up over the first optimizer steps (0: none, as the original)
+    head_lr_scale: float = 1.0  # learning-rate factor of the Gaussian heads' output layers (1: as the original)
     seed: int = 3407
     device: str = "cpu"
     encoder_layers: int = 3
@@ -181,6 +182,22 @@ def learning_rate_at(config: TrainConfig, epoch: int, step: int) -> float:
 def _generator(*key: int) -> torch.Generator:
     state = np.random.SeedSequence(list(key)).generate_state(2, dtype=np.uint32)
     return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
+
+
+def parameter_groups(model: nn.Module, head_lr_scale: float) -> List[Dict[str, Any]]:
+    """AdamW's parameter groups: the output layers of the Gaussian heads (``*.gaussian.3``, which map a 256-d
+    content to 80 positions of up to ~100 m) with ``lr_scale = head_lr_scale``, everything else with 1.
+
+    Adam moves each weight by about the learning rate per step, so an output layer whose outputs must grow from
+    PyTorch's initial O(0.1) to tens of metres needs many steps at GameFormer-Planner's rate; a larger rate for
+    those layers alone lets them scale up sooner without speeding up the rest.
+    """
+    if head_lr_scale == 1.0:  # one group, as GameFormer-Planner's optimizer
+        return [{"params": list(model.parameters()), "lr_scale": 1.0}]
+    head, rest = [], []
+    for name, parameter in model.named_parameters():
+        (head if ".gaussian.3." in name else rest).append(parameter)
+    return [{"params": rest, "lr_scale": 1.0}, {"params": head, "lr_scale": float(head_lr_scale)}]
 
 
 def epoch_order(
@@ -467,6 +484,10 @@ def _check_resumable(saved: Dict[str, Any], config: TrainConfig, digest: str, pa
     old = TrainConfig(**saved["config"])
     changed = [f.name for f in fields(TrainConfig) if getattr(old, f.name) != getattr(config, f.name)]
     refused = [name for name in changed if name not in RESUMABLE_CHANGES]
+    if "lr_milestones" in refused:  # a new schedule for the epochs to come is fine; the steps taken keep theirs
+        reached = int(saved["progress"]["epoch"])
+        if all(learning_rate_at(old, e, 10**9) == learning_rate_at(config, e, 10**9) for e in range(1, reached + 1)):
+            refused.remove("lr_milestones")
     if refused:
         settings = ", ".join(f"{n}={getattr(old, n)!r}" for n in refused)
         allowed = ", ".join(RESUMABLE_CHANGES)
@@ -492,7 +513,7 @@ def train(
         them in memory).
     :param init_checkpoint: a state dict to start from (fine-tuning); default: fresh weights from ``config.seed``.
     :param resume: continue the run whose ``train_state.pt`` is in ``out_dir`` (its settings, but for
-        :data:`RESUMABLE_CHANGES`, must be ``config``'s).
+        :data:`RESUMABLE_CHANGES` and milestones that leave the epochs reached as they were, must be ``config``'s).
     :param max_minutes: stop at the first step boundary after this many minutes of this call, with the training
         state saved (``finished`` False in the result).
     :param stop_after_steps: stop so after this many steps of this call.
@@ -566,7 +587,9 @@ def _train(
     model.trim_padding = config.trim_padding
     model.set_gate(None)
     model.train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    optimizer = torch.optim.AdamW(
+        parameter_groups(model, config.head_lr_scale), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
     dtype = autocast_dtype(config.precision, device)
     scaler = _grad_scaler(device, dtype == torch.float16)
     run = _Progress()
@@ -703,7 +726,7 @@ def _train(
                     f"(samples {[names[i] for i in index] if names is not None else index})"
                 )
             for group in optimizer.param_groups:
-                group["lr"] = learning_rate_at(config, run.epoch, run.step)
+                group["lr"] = learning_rate_at(config, run.epoch, run.step) * group["lr_scale"]
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(terms.total).backward()
             scaler.unscale_(optimizer)
