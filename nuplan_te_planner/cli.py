@@ -152,8 +152,10 @@ def _train(args: argparse.Namespace) -> int:
     import os
     from dataclasses import asdict, fields
 
+    import torch
+
     from nuplan_te_planner.training import SampleFiles, TrainConfig, train
-    from nuplan_te_planner.training.trainer import RESUMABLE_CHANGES
+    from nuplan_te_planner.training.trainer import RESUMABLE_CHANGES, STATE_FILE
 
     # settings a resumed run may change; elsewhere None means "the default"
     workflow = {name: getattr(args, name, None) for name in RESUMABLE_CHANGES}
@@ -165,7 +167,11 @@ def _train(args: argparse.Namespace) -> int:
             run = json.load(f)
         if args.lr_milestones is not None:  # a new schedule for the epochs to come (the trainer checks the past)
             workflow["lr_milestones"] = tuple(args.lr_milestones)
-        config = TrainConfig(**{**run["config"], **{k: v for k, v in workflow.items() if v is not None}})
+        settings = run["config"]
+        state_file = os.path.join(args.resume, STATE_FILE)
+        if os.path.isfile(state_file):  # the settings the run last went on with (a resume may have changed some)
+            settings = torch.load(state_file, map_location="cpu", weights_only=False)["config"]
+        config = TrainConfig(**{**settings, **{k: v for k, v in workflow.items() if v is not None}})
         out, train_dir, valid_dir, init = args.resume, run["train"], run["valid"], run["init"]
     else:
         if not args.train or not args.out:

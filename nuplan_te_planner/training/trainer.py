@@ -485,7 +485,8 @@ def _check_resumable(saved: Dict[str, Any], config: TrainConfig, digest: str, pa
     changed = [f.name for f in fields(TrainConfig) if getattr(old, f.name) != getattr(config, f.name)]
     refused = [name for name in changed if name not in RESUMABLE_CHANGES]
     if "lr_milestones" in refused:  # a new schedule for the epochs to come is fine; the steps taken keep theirs
-        reached = int(saved["progress"]["epoch"])
+        progress = saved["progress"]
+        reached = int(progress["epoch"]) - (int(progress["step_in_epoch"]) == 0)  # epochs with steps taken
         if all(learning_rate_at(old, e, 10**9) == learning_rate_at(config, e, 10**9) for e in range(1, reached + 1)):
             refused.remove("lr_milestones")
     if refused:
@@ -601,7 +602,10 @@ def _train(
         saved = torch.load(state_path, map_location=device, weights_only=False)
         _check_resumable(saved, config, digest, state_path)
         model.load_state_dict(saved["model"])
+        scales = [group["lr_scale"] for group in optimizer.param_groups]
         optimizer.load_state_dict(saved["optimizer"])
+        for group, scale in zip(optimizer.param_groups, scales):  # the groups' factors come from the config
+            group["lr_scale"] = scale
         scaler.load_state_dict(saved["scaler"])
         run = _Progress(**saved["progress"])
         if processes.rank < len(saved["processes"]) and len(saved["processes"]) == processes.world_size:
