@@ -190,6 +190,13 @@ def test_resume_refuses_other_settings_or_data_and_a_missing_state(sample_dir, t
         resume=True,
     )  # more epochs and a decay after the first: allowed
     assert extended.finished and [log.epoch for log in extended.logs] == [1, 2]
+    # at an epoch boundary the next epoch may get a new rate: its steps are still to come
+    third = TrainConfig(epochs=3, batch_size=6, seed=0, lr_milestones=(1, 2))
+    assert [log.epoch for log in train(files, None, str(tmp_path), third, progress=False, resume=True).logs] == [
+        1,
+        2,
+        3,
+    ]
 
 
 def test_the_cli_stops_after_max_minutes_and_resumes_from_the_run_directory(sample_dir, tmp_path, capsys):

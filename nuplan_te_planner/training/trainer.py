@@ -517,7 +517,7 @@ def train(
         :data:`RESUMABLE_CHANGES` and milestones that leave the epochs reached as they were, must be ``config``'s).
     :param max_minutes: stop at the first step boundary after this many minutes of this call, with the training
         state saved (``finished`` False in the result).
-    :param stop_after_steps: stop so after this many steps of this call.
+    :param stop_after_steps: stop the same way after this many steps of this call.
     :raises ValueError: on an empty training set, a non-finite loss (the step's samples are named), or a run that
         cannot be resumed with these settings; ``FileNotFoundError`` when there is no state to resume.
     """
