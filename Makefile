@@ -8,6 +8,8 @@ TORCH_SPEC ?= torch==2.13.0
 # A GameFormer-Planner state dict for the demo and the nuPlan runs (empty: the shipped checkpoints/synth14_gameformer.pth;
 # random: random weights)
 CHECKPOINT ?=
+# The demo's TE gate: synth14 (calibrated for the shipped checkpoint), the paper's 30,28, or none
+THRESHOLDS ?= synth14
 # make train: minutes per piece (empty: to the end); run it again to continue where it stopped
 MINUTES ?=
 TRAIN_RUN ?= results/train_synth14
@@ -29,8 +31,8 @@ bench:
 
 # The project's main job: the TE planner on one scenario of each Synth14 type in all three challenges, then pictures.
 demo:
-	$(PYTHON) -m nuplan_te_planner.cli simulate --planner te_planner --scenarios-per-type 1 --seed 0 --workers 2 --out results/demo $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
-	$(PYTHON) -m nuplan_te_planner.cli render --type waiting_for_pedestrian_to_cross --seed 0 --out results/demo/pictures $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(PYTHON) -m nuplan_te_planner.cli simulate --planner te_planner --scenarios-per-type 1 --seed 0 --workers 2 --thresholds $(THRESHOLDS) --out results/demo $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(PYTHON) -m nuplan_te_planner.cli render --type waiting_for_pedestrian_to_cross --seed 0 --thresholds $(THRESHOLDS) --out results/demo/pictures $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 # The TE planner on Synth14 through nuPlan's own run_simulation, all three challenges (needs nuplan-devkit installed).
 nuplan:

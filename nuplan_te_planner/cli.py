@@ -28,9 +28,16 @@ CHECKPOINT_HELP = (
 )
 
 
+THRESHOLDS_HELP = "TE gate: T0,T1 (e.g. the paper's 30,28), 'synth14' (calibrated for the shipped checkpoint) or none"
+
+
 def _thresholds(text: str):
     if text.lower() in ("none", "off"):
         return None
+    if text.lower() == "synth14":
+        from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_THRESHOLDS
+
+        return SHIPPED_CHECKPOINT_THRESHOLDS
     return tuple(float(v) for v in text.split(","))
 
 
@@ -289,7 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--types", nargs="+", default=None, help="scenario types (default: all 14)")
     sim.add_argument("--workers", type=int, default=2)
     sim.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
-    sim.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0), help="TE gate, e.g. 30,28 or none")
+    sim.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0), help=THRESHOLDS_HELP)
     sim.add_argument(
         "--forecast-mode",
         default="most_likely",
@@ -318,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--seed", type=int, default=0)
     ren.add_argument("--challenge", default="closed_loop_nonreactive_agents", choices=list(CHALLENGES[1:]))
     ren.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
-    ren.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0))
+    ren.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0), help=THRESHOLDS_HELP)
     ren.add_argument("--every", type=float, default=3.0, help="seconds between frames")
     ren.add_argument("--gif", action="store_true")
     ren.add_argument("--out", default="results/render")

@@ -8,13 +8,16 @@ import pytest
 from omegaconf import OmegaConf
 
 from nuplan_te_planner.entropy import NORMALIZATIONS
+from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_THRESHOLDS
 from nuplan_te_planner.planner import CANDIDATE_SOURCES
 from nuplan_te_planner.scenarios.families import FAMILIES
 from nuplan_te_planner.scoring import FORECAST_MODES
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
-#: The paper's thresholds per preset (Test14-random [30, 28]; Test14-hard [30, 25], [40, 30] for R-CLS).
+#: The paper's thresholds per preset (Test14-random [30, 28]; Test14-hard [30, 25], [40, 30] for R-CLS), and those
+#: calibrated for the shipped Synth14 checkpoint (checkpoints/MODEL_CARD.md).
 PRESET_THRESHOLDS = {
+    "te_gameformer_synth14": SHIPPED_CHECKPOINT_THRESHOLDS,
     "te_gameformer": (30.0, 28.0),
     "te_gameformer_test14_hard": (30.0, 25.0),
     "te_gameformer_test14_hard_reactive": (40.0, 30.0),
@@ -68,3 +71,14 @@ def test_split_filters_hold_the_published_splits(split):
         pytest.skip(f"{published} is absent (../shared holds the published splits)")
     ours = OmegaConf.load(CONFIG_DIR / "scenario_filter" / f"{split.replace('-', '_')}.yaml")
     assert OmegaConf.to_container(ours) == OmegaConf.to_container(OmegaConf.load(published))
+
+
+def test_the_cli_names_the_shipped_checkpoints_gate_as_the_synth14_preset_does():
+    from nuplan_te_planner.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["simulate", "--thresholds", "synth14"]).thresholds == PRESET_THRESHOLDS[
+        "te_gameformer_synth14"
+    ]
+    assert parser.parse_args(["simulate", "--thresholds", "30,25"]).thresholds == (30.0, 25.0)
+    assert parser.parse_args(["simulate", "--thresholds", "none"]).thresholds is None

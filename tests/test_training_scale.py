@@ -392,3 +392,16 @@ def test_sigterm_stops_a_run_at_a_step_with_its_state_saved(sample_dir, tmp_path
     assert "continue with: te-planner train --resume" in out
     state = torch.load(run / STATE_FILE, weights_only=False)
     assert state["progress"]["step"] >= 1 and state["progress"]["epoch"] < 1000
+
+
+def test_a_log_row_with_a_new_column_widens_the_csv(tmp_path):
+    from nuplan_te_planner.training.trainer import _append_csv
+
+    path = str(tmp_path / "curve.csv")
+    _append_csv(path, {"step": 1, "loss": 2.0})
+    _append_csv(path, {"step": 2, "loss": 1.5, "miss_rate": 0.5})  # a metric a later trainer version added
+    _append_csv(path, {"step": 3, "loss": 1.0})
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["step"] for r in rows] == ["1", "2", "3"]
+    assert [r["miss_rate"] for r in rows] == ["", "0.5", ""] and rows[2]["loss"] == "1.0"

@@ -25,6 +25,9 @@ logger = logging.getLogger(__name__)
 
 #: The checkpoint shipped with the repository (Synth14 training; not a nuPlan model).
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "synth14_gameformer.pth"
+#: The TE gate calibrated for the shipped checkpoint (``te-planner calibrate``, half of the active neighbours frozen
+#: before each level on the validation seeds; checkpoints/MODEL_CARD.md). The paper's thresholds are for nuPlan models.
+SHIPPED_CHECKPOINT_THRESHOLDS = (145955.1562, 76627.6406)
 #: The checkpoint value that asks for random weights (smoke runs).
 RANDOM_WEIGHTS = "random"
 CHECKPOINT_ENV = "TE_GAMEFORMER_CHECKPOINT"

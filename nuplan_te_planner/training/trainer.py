@@ -527,290 +527,273 @@ def train(
     processes = Processes.from_environment(config.device)
     try:
         with _StopSignal() as stop_signal:
-            return _train(
-                stop_signal,
-                train_set,
-                valid_set,
-                out_dir,
-                config,
-                init_checkpoint,
-                progress,
-                resume,
-                max_minutes,
-                stop_after_steps,
-                started,
-                processes,
-            )
-    finally:
-        processes.close()
-
-
-def _train(
-    stop_signal,
-    train_set,
-    valid_set,
-    out_dir,
-    config,
-    init_checkpoint,
-    progress,
-    resume,
-    max_minutes,
-    stop_after_steps,
-    started,
-    processes,
-):
-    device = processes.device(config.device)
-    if len(train_set) < processes.world_size:
-        raise ValueError(f"{len(train_set)} training samples cannot be shared by {processes.world_size} processes")
-    if config.batch_size % processes.world_size:
-        raise ValueError(f"batch_size {config.batch_size} is not a multiple of the {processes.world_size} processes")
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    main_process = processes.is_main
-    progress = progress and main_process
-    os.makedirs(out_dir, exist_ok=True)
-    state_path = os.path.join(out_dir, STATE_FILE)
-    digest = _dataset_digest(train_set)
-
-    torch.manual_seed(config.seed)
-    if init_checkpoint and not resume:
-        model = load_gameformer(init_checkpoint, device=device)
-        if config.zero_init_plan_output:
-            logger.warning("zero_init_plan_output is for fresh models: ignored when fine-tuning %s", init_checkpoint)
-    else:
-        model = GameFormer(config.encoder_layers, config.decoder_levels, neighbors=config.neighbors).to(device)
-        if config.zero_init_plan_output and not resume:
-            zero_plan_output(model)
-    if processes.distributed:  # the same initial weights everywhere, then each process its own dropout stream
-        torch.manual_seed(config.seed * 1000 + processes.rank + 1)
-    if config.dropout is not None:
-        set_dropout(model, config.dropout)
-    model.trim_padding = config.trim_padding
-    model.set_gate(None)
-    model.train()
-    optimizer = torch.optim.AdamW(
-        parameter_groups(model, config.head_lr_scale), lr=config.learning_rate, weight_decay=config.weight_decay
-    )
-    dtype = autocast_dtype(config.precision, device)
-    scaler = _grad_scaler(device, dtype == torch.float16)
-    run = _Progress()
-    logs: List[EpochLog] = []
-
-    if resume:
-        if not os.path.isfile(state_path):
-            raise FileNotFoundError(f"no training state to resume in {out_dir!r} (expected {STATE_FILE})")
-        saved = torch.load(state_path, map_location=device, weights_only=False)
-        _check_resumable(saved, config, digest, state_path)
-        model.load_state_dict(saved["model"])
-        scales = [group["lr_scale"] for group in optimizer.param_groups]
-        optimizer.load_state_dict(saved["optimizer"])
-        for group, scale in zip(optimizer.param_groups, scales):  # the groups' factors come from the config
-            group["lr_scale"] = scale
-        scaler.load_state_dict(saved["scaler"])
-        run = _Progress(**saved["progress"])
-        if processes.rank < len(saved["processes"]) and len(saved["processes"]) == processes.world_size:
-            own = saved["processes"][processes.rank]
-            _set_rng_state(own["rng"], device)
-            run.totals = own["totals"]
-        else:
-            logger.warning(
-                "resumed with %d processes, saved with %d: RNG streams start anew",
-                processes.world_size,
-                len(saved["processes"]),
-            )
-            run.totals = {}
-        logs = [EpochLog(**log) for log in saved["logs"]]
-        if progress:
-            print(f"resumed {out_dir} at epoch {run.epoch} step {run.step_in_epoch} ({run.step} steps)", flush=True)
-        if main_process:  # rows a hard stop wrote after the saved state would come again
-            _keep_rows(os.path.join(out_dir, "curve.csv"), lambda row: int(row["step"]) <= run.step)
-            _keep_rows(os.path.join(out_dir, "train_log.csv"), lambda row: int(row["epoch"]) < run.epoch)
-    elif main_process:
-        for name in ("curve.csv", "train_log.csv"):
-            if os.path.isfile(os.path.join(out_dir, name)):
-                os.remove(os.path.join(out_dir, name))
-        with open(os.path.join(out_dir, "train_config.txt"), "w") as f:
-            f.write(
-                f"{asdict(config)}\ntrain samples {len(train_set)}, valid samples {len(valid_set or [])}\n"
-                f"processes {processes.world_size}\n"
-            )
-
-    raw_model = model
-    if processes.distributed:
-        model = nn.parallel.DistributedDataParallel(
-            model,
-            device_ids=[device.index] if device.type == "cuda" else None,
-            find_unused_parameters=True,  # a batch without neighbours leaves the agent LSTM unused
-            broadcast_buffers=False,  # the model's buffers are constants
-        )
-    pool = CountPool(processes.sum, processes.world_size) if processes.distributed else ONE_PROCESS
-    steps = math.ceil(len(train_set) / config.batch_size)
-    if config.max_steps_per_epoch is not None:
-        steps = min(steps, config.max_steps_per_epoch)
-    levels = raw_model.decoder.levels
-
-    def save_state() -> None:
-        shares = processes.gather({"rng": _rng_state(device), "totals": dict(run.totals)})
-        if main_process:
-            _save_atomic(
-                {
-                    "format": _STATE_FORMAT,
-                    "config": asdict(config),
-                    "train_digest": digest,
-                    "model": raw_model.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "scaler": scaler.state_dict(),
-                    "progress": {**asdict(run), "totals": {}},
-                    "processes": shares,
-                    "logs": [asdict(log) for log in logs],
-                },
-                state_path,
-            )
-        processes.barrier()
-
-    def validate_curve() -> None:
-        if main_process:
-            metrics = evaluate(
-                raw_model,
-                valid_set,
-                config.batch_size,
-                config.mask_unobserved,
-                config.control_bound_weight,
-                config.workers,
-            )
-            row = {
-                "step": run.step,
-                "samples": run.samples,
-                "epoch": run.epoch,
-                "lr": optimizer.param_groups[0]["lr"],
-                "seconds": round(time.perf_counter() - started, 1),
-            }
-            row.update({f"valid_{k}": v for k, v in metrics.items()})
-            _append_csv(os.path.join(out_dir, "curve.csv"), row)
-            if progress:
-                print(f"step {run.step}: {row}", flush=True)
-        processes.barrier()
-
-    budget_s = None if max_minutes is None else 60.0 * max_minutes
-    sample_sizes = _sample_sizes(train_set, digest, out_dir, config.workers) if config.bucket_batches > 1 else None
-    steps_this_call = 0
-    while run.epoch <= config.epochs:
-        epoch_start = time.perf_counter() - run.epoch_seconds
-        sampler = EpochBatches(
-            epoch_order(len(train_set), config.seed, run.epoch, sample_sizes, config.batch_size, config.bucket_batches),
-            config.batch_size,
-            steps,
-            run.step_in_epoch,
-            processes.rank,
-            processes.world_size,
-        )
-        loader = torch.utils.data.DataLoader(
-            train_set,
-            batch_sampler=sampler,
-            num_workers=config.workers,
-            pin_memory=device.type == "cuda",
-            generator=torch.Generator().manual_seed(config.seed),  # leaves the global RNG (dropout) alone
-        )
-        recent: List[float] = []
-        piece_start = time.perf_counter()
-        for batch in loader:
-            step = run.step_in_epoch
-            global_size = len(sampler.global_batch(step))
-            batch = _to_device(batch, device)
-            autocast = torch.autocast(device.type, dtype=dtype) if dtype else contextlib.nullcontext()
-            with autocast:
-                terms, plan, last, best, outputs = _step(
-                    model, levels, batch, config.mask_unobserved, config.control_bound_weight, pool
-                )
-            if not torch.isfinite(terms.total) and dtype != torch.float16:  # fp16: the scaler skips such steps
-                names = getattr(train_set, "names", None)
-                index = sampler.global_batch(step).tolist()
+            device = processes.device(config.device)
+            if len(train_set) < processes.world_size:
                 raise ValueError(
-                    f"non-finite loss at epoch {run.epoch} step {step} "
-                    f"(samples {[names[i] for i in index] if names is not None else index})"
+                    f"{len(train_set)} training samples cannot be shared by {processes.world_size} processes"
                 )
-            for group in optimizer.param_groups:
-                group["lr"] = learning_rate_at(config, run.epoch, run.step) * group["lr_scale"]
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(terms.total).backward()
-            scaler.unscale_(optimizer)
-            nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
-            scaler.step(optimizer)
-            scaler.update()
-            with torch.no_grad():
-                metrics = _batch_metrics(batch, plan, last, best, outputs)
-            # the process's loss is its share of the global mean times the processes (CountPool): weight it so
-            # that the sums over processes give the global batch's loss
-            share = global_size / processes.world_size
-            metrics.update(loss=float(terms.total.detach()) * share, loss_n=share)
-            _add(run.totals, metrics)
-            recent.append(float(terms.total.detach()))
-            run.step_in_epoch += 1
-            run.step += 1
-            run.samples += global_size
-            if progress and run.step_in_epoch % 20 == 0:
-                rate = len(recent) * config.batch_size / max(time.perf_counter() - piece_start, 1e-9)
-                print(
-                    f"epoch {run.epoch} step {run.step_in_epoch}/{sampler.stop} loss "
-                    f"{sum(recent[-20:]) / len(recent[-20:]):.4f} ({rate:.1f} samples/s)",
-                    flush=True,
+            if config.batch_size % processes.world_size:
+                raise ValueError(
+                    f"batch_size {config.batch_size} is not a multiple of the {processes.world_size} processes"
                 )
-            if config.validate_every_steps and valid_set is not None and run.step % config.validate_every_steps == 0:
-                validate_curve()
-            steps_this_call += 1
-            out_of_time = (
-                (stop_after_steps is not None and steps_this_call >= stop_after_steps)
-                or (budget_s is not None and time.perf_counter() - started >= budget_s)
-                or stop_signal.received
+            if config.threads:
+                torch.set_num_threads(config.threads)
+            main_process = processes.is_main
+            progress = progress and main_process
+            os.makedirs(out_dir, exist_ok=True)
+            state_path = os.path.join(out_dir, STATE_FILE)
+            digest = _dataset_digest(train_set)
+
+            torch.manual_seed(config.seed)
+            if init_checkpoint and not resume:
+                model = load_gameformer(init_checkpoint, device=device)
+                if config.zero_init_plan_output:
+                    logger.warning(
+                        "zero_init_plan_output is for fresh models: ignored when fine-tuning %s", init_checkpoint
+                    )
+            else:
+                model = GameFormer(config.encoder_layers, config.decoder_levels, neighbors=config.neighbors).to(device)
+                if config.zero_init_plan_output and not resume:
+                    zero_plan_output(model)
+            if processes.distributed:  # the same initial weights everywhere, then each process its own dropout stream
+                torch.manual_seed(config.seed * 1000 + processes.rank + 1)
+            if config.dropout is not None:
+                set_dropout(model, config.dropout)
+            model.trim_padding = config.trim_padding
+            model.set_gate(None)
+            model.train()
+            optimizer = torch.optim.AdamW(
+                parameter_groups(model, config.head_lr_scale), lr=config.learning_rate, weight_decay=config.weight_decay
             )
-            if processes.distributed:  # every process stops at the same step
-                out_of_time = processes.any(out_of_time, device)
-            if out_of_time or (config.checkpoint_every_steps and run.step % config.checkpoint_every_steps == 0):
-                run.epoch_seconds = time.perf_counter() - epoch_start
-                save_state()
-            if out_of_time:
+            dtype = autocast_dtype(config.precision, device)
+            scaler = _grad_scaler(device, dtype == torch.float16)
+            run = _Progress()
+            logs: List[EpochLog] = []
+
+            if resume:
+                if not os.path.isfile(state_path):
+                    raise FileNotFoundError(f"no training state to resume in {out_dir!r} (expected {STATE_FILE})")
+                saved = torch.load(state_path, map_location=device, weights_only=False)
+                _check_resumable(saved, config, digest, state_path)
+                model.load_state_dict(saved["model"])
+                scales = [group["lr_scale"] for group in optimizer.param_groups]
+                optimizer.load_state_dict(saved["optimizer"])
+                for group, scale in zip(optimizer.param_groups, scales):  # the groups' factors come from the config
+                    group["lr_scale"] = scale
+                scaler.load_state_dict(saved["scaler"])
+                run = _Progress(**saved["progress"])
+                if processes.rank < len(saved["processes"]) and len(saved["processes"]) == processes.world_size:
+                    own = saved["processes"][processes.rank]
+                    _set_rng_state(own["rng"], device)
+                    run.totals = own["totals"]
+                else:
+                    logger.warning(
+                        "resumed with %d processes, saved with %d: RNG streams start anew",
+                        processes.world_size,
+                        len(saved["processes"]),
+                    )
+                    run.totals = {}
+                logs = [EpochLog(**log) for log in saved["logs"]]
                 if progress:
                     print(
-                        f"stopped after {steps_this_call} steps at epoch {run.epoch} step {run.step_in_epoch} "
-                        f"({run.step} steps); continue with --resume {out_dir}",
+                        f"resumed {out_dir} at epoch {run.epoch} step {run.step_in_epoch} ({run.step} steps)",
                         flush=True,
                     )
-                return TrainResult(logs, False, run.step, run.samples)
-        # end of the epoch: pooled metrics, validation, the epoch's files
-        names = sorted(run.totals)
-        pooled = processes.sum(torch.tensor([run.totals[k] for k in names], dtype=torch.float64, device=device))
-        log = EpochLog(
-            run.epoch,
-            optimizer.param_groups[0]["lr"],
-            0.0,
-            train=_pool(dict(zip(names, pooled.tolist()))),
-            step=run.step,
-            samples=run.samples,
-        )
-        if main_process and valid_set is not None and len(valid_set):
-            log.valid = evaluate(
-                raw_model,
-                valid_set,
-                config.batch_size,
-                config.mask_unobserved,
-                config.control_bound_weight,
-                config.workers,
+                if main_process:  # rows a hard stop wrote after the saved state would come again
+                    _keep_rows(os.path.join(out_dir, "curve.csv"), lambda row: int(row["step"]) <= run.step)
+                    _keep_rows(os.path.join(out_dir, "train_log.csv"), lambda row: int(row["epoch"]) < run.epoch)
+            elif main_process:
+                for name in ("curve.csv", "train_log.csv"):
+                    if os.path.isfile(os.path.join(out_dir, name)):
+                        os.remove(os.path.join(out_dir, name))
+                with open(os.path.join(out_dir, "train_config.txt"), "w") as f:
+                    f.write(
+                        f"{asdict(config)}\ntrain samples {len(train_set)}, valid samples {len(valid_set or [])}\n"
+                        f"processes {processes.world_size}\n"
+                    )
+
+            raw_model = model
+            if processes.distributed:
+                model = nn.parallel.DistributedDataParallel(
+                    model,
+                    device_ids=[device.index] if device.type == "cuda" else None,
+                    find_unused_parameters=True,  # a batch without neighbours leaves the agent LSTM unused
+                    broadcast_buffers=False,  # the model's buffers are constants
+                )
+            pool = CountPool(processes.sum, processes.world_size) if processes.distributed else ONE_PROCESS
+            steps = math.ceil(len(train_set) / config.batch_size)
+            if config.max_steps_per_epoch is not None:
+                steps = min(steps, config.max_steps_per_epoch)
+            levels = raw_model.decoder.levels
+
+            def save_state() -> None:
+                shares = processes.gather({"rng": _rng_state(device), "totals": dict(run.totals)})
+                if main_process:
+                    _save_atomic(
+                        {
+                            "format": _STATE_FORMAT,
+                            "config": asdict(config),
+                            "train_digest": digest,
+                            "model": raw_model.state_dict(),
+                            "optimizer": optimizer.state_dict(),
+                            "scaler": scaler.state_dict(),
+                            "progress": {**asdict(run), "totals": {}},
+                            "processes": shares,
+                            "logs": [asdict(log) for log in logs],
+                        },
+                        state_path,
+                    )
+                processes.barrier()
+
+            def validation_metrics() -> Dict[str, float]:
+                return evaluate(
+                    raw_model,
+                    valid_set,
+                    config.batch_size,
+                    config.mask_unobserved,
+                    config.control_bound_weight,
+                    config.workers,
+                )
+
+            def validate_curve() -> None:
+                if main_process:
+                    metrics = validation_metrics()
+                    row = {
+                        "step": run.step,
+                        "samples": run.samples,
+                        "epoch": run.epoch,
+                        "lr": optimizer.param_groups[0]["lr"],
+                        "seconds": round(time.perf_counter() - started, 1),
+                    }
+                    row.update({f"valid_{k}": v for k, v in metrics.items()})
+                    _append_csv(os.path.join(out_dir, "curve.csv"), row)
+                    if progress:
+                        print(f"step {run.step}: {row}", flush=True)
+                processes.barrier()
+
+            budget_s = None if max_minutes is None else 60.0 * max_minutes
+            sample_sizes = (
+                _sample_sizes(train_set, digest, out_dir, config.workers) if config.bucket_batches > 1 else None
             )
-        log.seconds = time.perf_counter() - epoch_start
-        logs.append(log)
-        if main_process:
-            weights = {k: v.detach().cpu() for k, v in raw_model.state_dict().items()}
-            torch.save(weights, os.path.join(out_dir, f"epoch_{run.epoch}.pth"))
-            ade = (log.valid or log.train)["planner_ade"]
-            if ade < run.best_ade:
-                run.best_ade = ade
-                torch.save(weights, os.path.join(out_dir, "best.pth"))
-            _append_csv(os.path.join(out_dir, "train_log.csv"), log.row())
-            if progress:
-                print(f"epoch {run.epoch}: {log.row()}", flush=True)
-        run = replace(run, epoch=run.epoch + 1, step_in_epoch=0, epoch_seconds=0.0, totals={})
-        save_state()
-    return TrainResult(logs, True, run.step, run.samples)
+            steps_this_call = 0
+            while run.epoch <= config.epochs:
+                epoch_start = time.perf_counter() - run.epoch_seconds
+                sampler = EpochBatches(
+                    epoch_order(
+                        len(train_set), config.seed, run.epoch, sample_sizes, config.batch_size, config.bucket_batches
+                    ),
+                    config.batch_size,
+                    steps,
+                    run.step_in_epoch,
+                    processes.rank,
+                    processes.world_size,
+                )
+                loader = torch.utils.data.DataLoader(
+                    train_set,
+                    batch_sampler=sampler,
+                    num_workers=config.workers,
+                    pin_memory=device.type == "cuda",
+                    generator=torch.Generator().manual_seed(config.seed),  # leaves the global RNG (dropout) alone
+                )
+                recent: List[float] = []
+                piece_start = time.perf_counter()
+                for batch in loader:
+                    step = run.step_in_epoch
+                    global_size = len(sampler.global_batch(step))
+                    batch = _to_device(batch, device)
+                    autocast = torch.autocast(device.type, dtype=dtype) if dtype else contextlib.nullcontext()
+                    with autocast:
+                        terms, plan, last, best, outputs = _step(
+                            model, levels, batch, config.mask_unobserved, config.control_bound_weight, pool
+                        )
+                    if not torch.isfinite(terms.total) and dtype != torch.float16:  # fp16: the scaler skips such steps
+                        names = getattr(train_set, "names", None)
+                        index = sampler.global_batch(step).tolist()
+                        raise ValueError(
+                            f"non-finite loss at epoch {run.epoch} step {step} "
+                            f"(samples {[names[i] for i in index] if names is not None else index})"
+                        )
+                    for group in optimizer.param_groups:
+                        group["lr"] = learning_rate_at(config, run.epoch, run.step) * group["lr_scale"]
+                    optimizer.zero_grad(set_to_none=True)
+                    scaler.scale(terms.total).backward()
+                    scaler.unscale_(optimizer)
+                    nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
+                    scaler.step(optimizer)
+                    scaler.update()
+                    with torch.no_grad():
+                        metrics = _batch_metrics(batch, plan, last, best, outputs)
+                    # the process's loss is its share of the global mean times the processes (CountPool): weight it so
+                    # that the sums over processes give the global batch's loss
+                    share = global_size / processes.world_size
+                    metrics.update(loss=float(terms.total.detach()) * share, loss_n=share)
+                    _add(run.totals, metrics)
+                    recent.append(float(terms.total.detach()))
+                    run.step_in_epoch += 1
+                    run.step += 1
+                    run.samples += global_size
+                    if progress and run.step_in_epoch % 20 == 0:
+                        rate = len(recent) * config.batch_size / max(time.perf_counter() - piece_start, 1e-9)
+                        print(
+                            f"epoch {run.epoch} step {run.step_in_epoch}/{sampler.stop} loss "
+                            f"{sum(recent[-20:]) / len(recent[-20:]):.4f} ({rate:.1f} samples/s)",
+                            flush=True,
+                        )
+                    if (
+                        config.validate_every_steps
+                        and valid_set is not None
+                        and run.step % config.validate_every_steps == 0
+                    ):
+                        validate_curve()
+                    steps_this_call += 1
+                    out_of_time = (
+                        (stop_after_steps is not None and steps_this_call >= stop_after_steps)
+                        or (budget_s is not None and time.perf_counter() - started >= budget_s)
+                        or stop_signal.received
+                    )
+                    if processes.distributed:  # every process stops at the same step
+                        out_of_time = processes.any(out_of_time, device)
+                    if out_of_time or (config.checkpoint_every_steps and run.step % config.checkpoint_every_steps == 0):
+                        run.epoch_seconds = time.perf_counter() - epoch_start
+                        save_state()
+                    if out_of_time:
+                        if progress:
+                            print(
+                                f"stopped after {steps_this_call} steps at epoch {run.epoch} step {run.step_in_epoch} "
+                                f"({run.step} steps); continue with --resume {out_dir}",
+                                flush=True,
+                            )
+                        return TrainResult(logs, False, run.step, run.samples)
+                # end of the epoch: pooled metrics, validation, the epoch's files
+                names = sorted(run.totals)
+                pooled = processes.sum(torch.tensor([run.totals[k] for k in names], dtype=torch.float64, device=device))
+                log = EpochLog(
+                    run.epoch,
+                    optimizer.param_groups[0]["lr"],
+                    0.0,
+                    train=_pool(dict(zip(names, pooled.tolist()))),
+                    step=run.step,
+                    samples=run.samples,
+                )
+                if main_process and valid_set is not None and len(valid_set):
+                    log.valid = validation_metrics()
+                log.seconds = time.perf_counter() - epoch_start
+                logs.append(log)
+                if main_process:
+                    weights = {k: v.detach().cpu() for k, v in raw_model.state_dict().items()}
+                    torch.save(weights, os.path.join(out_dir, f"epoch_{run.epoch}.pth"))
+                    ade = (log.valid or log.train)["planner_ade"]
+                    if ade < run.best_ade:
+                        run.best_ade = ade
+                        torch.save(weights, os.path.join(out_dir, "best.pth"))
+                    _append_csv(os.path.join(out_dir, "train_log.csv"), log.row())
+                    if progress:
+                        print(f"epoch {run.epoch}: {log.row()}", flush=True)
+                run = replace(run, epoch=run.epoch + 1, step_in_epoch=0, epoch_seconds=0.0, totals={})
+                save_state()
+            return TrainResult(logs, True, run.step, run.samples)
+    finally:
+        processes.close()
 
 
 def _keep_rows(path: str, keep) -> None:
@@ -827,10 +810,23 @@ def _keep_rows(path: str, keep) -> None:
 
 
 def _append_csv(path: str, row: Dict[str, float]) -> None:
-    """Append ``row`` to a CSV file, with a header when the file is new."""
-    first = not os.path.isfile(path)
+    """Append ``row`` to a CSV file, with a header when the file is new; a row with columns the file lacks (a metric
+    added by a later version of the trainer, in a resumed run) rewrites the file with the wider header."""
+    header: List[str] = []
+    if os.path.isfile(path):
+        with open(path, newline="") as f:
+            header = next(csv.reader(f), [])
+    if header and not set(row) <= set(header):
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        columns = header + [k for k in row if k not in header]
+        with open(path, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(rows)
+        header = columns
     with open(path, "a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(row))
-        if first:
+        writer = csv.DictWriter(f, fieldnames=header or list(row))
+        if not header:
             writer.writeheader()
         writer.writerow(row)

@@ -1,0 +1,21 @@
+# TE planner preset: Synth14 with the shipped checkpoint (thresholds calibrated for it: half of the active neighbours frozen before each level, checkpoints/MODEL_CARD.md).
+# thresholds = [T^0, T^1]: before game level k an agent whose Trajectory Entropy at level k-1 is below T^(k-1) is frozen.
+# Any field can be overridden on the command line, e.g. planner.te_gameformer_synth14.thresholds=[35,30].
+te_gameformer_synth14:
+  _target_: nuplan_te_planner.devkit.planner.TEGameFormerPlanner
+  _convert_: 'all'
+  # A GameFormer-Planner state dict. Unset: the shipped Synth14 checkpoint (not a nuPlan model; logged); random: random weights.
+  checkpoint_path: ${oc.env:TE_GAMEFORMER_CHECKPOINT,null}
+  thresholds: [145955.1562, 76627.6406]
+  freeze_ego: false                   # the ego's modes are the candidates: keep decoding it (see README)
+  entropy_normalization: step         # step (paper, eq. 10) | displacement | final (section 4.4.2 ablation)
+  candidate_sources: [ego_modes, planner_plan, centerline]
+  forecast_mode: most_likely          # most_likely | weighted | constant_velocity | hedged
+  hybrid_horizon_s: null              # e.g. 2.0: PDM-Hybrid's output, winner to 2 s then the learned plan
+  device: cpu                         # or cuda
+  torch_threads: null                 # intra-op threads; null keeps torch's default
+  query_radius_m: 60.0                # lanes and crosswalks (GameFormer-Planner's map query)
+  drivable_radius_m: 110.0            # drivable area and stop lines for the scorer
+  repair_route: true                  # PDM-Closed's route repair at the first step (false: the route as given)
+  seed: 0                             # torch seed of the random weights (checkpoint_path: random)
+  planner_name: te_gameformer_synth14
