@@ -3,13 +3,15 @@ PYTHON ?= python3
 # The CPU build that installs from this machine's disk; a plain `pip install torch` would pull a multi-GB CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install test lint bench demo nuplan train
+.PHONY: install test lint bench fuzz demo nuplan train
 
 # A GameFormer-Planner state dict for the demo and the nuPlan runs (empty: the shipped checkpoints/synth14_gameformer.pth;
 # random: random weights)
 CHECKPOINT ?=
 # The demo's TE gate: synth14 (calibrated for the shipped checkpoint), the paper's 30,28, or none
 THRESHOLDS ?= synth14
+# make fuzz: hypothesis's seed (another seed, other cases)
+FUZZ_SEED ?= 0
 # make train: minutes per piece (empty: to the end); run it again to continue where it stopped
 MINUTES ?=
 TRAIN_RUN ?= results/train_synth14
@@ -23,6 +25,11 @@ test:
 
 lint:
 	$(PYTHON) -m ruff check .
+
+# The fuzz suite's long profile: thousands of mutated Synth14 scenes through the planner step (make test runs a
+# fast profile of it); prints the cases per mutation and the step times.
+fuzz:
+	$(PYTHON) -m pytest -q -p no:logging tests/test_fuzz.py --hypothesis-profile=fuzz --hypothesis-seed=$(FUZZ_SEED)
 
 bench:
 	$(PYTHON) -m nuplan_te_planner.benchmarks.model_bench

@@ -68,6 +68,8 @@ logger = logging.getLogger(__name__)
 
 CANDIDATE_SOURCES = ("ego_modes", "planner_plan", "centerline")
 DECISIONS = ("scored", "emergency_stop", "fallback_stop")
+#: Candidates whose totals differ by less than this are tied (the totals are in [0, 1]; float noise is ~1e-11).
+SCORE_TIE_TOLERANCE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -435,7 +437,10 @@ class TEPlanner:
         scores = self.scorer.score(rollout, forecasts, scoring_map)
         total = np.where(finite, np.nan_to_num(scores.total, nan=0.0), -1.0)
         report.scores = scores
-        best = int(np.lexsort((-report.candidate_prior, -total))[0])
+        # the best total, ties (to SCORE_TIE_TOLERANCE: rounding noise, e.g. of UTM-scale coordinates) broken by the
+        # model's prior, then by candidate order
+        tied = total >= total.max() - SCORE_TIE_TOLERANCE
+        best = int(np.lexsort((-report.candidate_prior, ~tied))[0])
         report.chosen = best
         if total[best] <= cfg.min_total_score:
             self._note(report, "every candidate scores 0; stopping")

@@ -7,7 +7,8 @@ puts them in ``report.reasons`` and the log):
   acceleration becomes 0, a non-finite steering angle is dropped (the controller estimates it from the yaw rate), a
   non-finite past sample takes the next finite one's values;
 * **agents**: duplicate track tokens keep their first agent; an agent whose current state is not finite is dropped;
-  a non-finite past sample becomes unobserved;
+  a non-finite past sample becomes unobserved; a negative box length or width is taken as its magnitude (the same
+  box); a zero one stays (a point or a line still collides);
 * **map**, per element (the others stay): lane centre lines, lane polygons, crosswalks, drivable-area rings and stop
   lines with a non-finite or absurd coordinate (beyond 1e8 m), or too few distinct points once repeated points are
   removed (2 for a line, 3 for a ring), are dropped, a lane with its centre line and polygon together.
@@ -142,7 +143,11 @@ def _sanitize_agents(agents: AgentsHistory) -> Tuple[AgentsHistory, List[str]]:
     past_broken = (agents.observed & ~sample_ok)[:-1][:, keep]
     if past_broken.any():
         messages.append(f"{int(past_broken.sum())} non-finite past agent samples marked unobserved")
-    if keep.all() and (observed == agents.observed).all():
+    negative = (observed[..., None] & (agents.size < 0)).any(axis=(0, 2)) & keep
+    if negative.any():
+        flipped = [tokens[i] for i in np.flatnonzero(negative)]
+        messages.append(f"negative box sizes taken as their magnitude: {flipped}")
+    if keep.all() and (observed == agents.observed).all() and not negative.any():
         return agents, messages
     clean = AgentsHistory(
         tuple(tokens[i] for i in np.flatnonzero(keep)),
@@ -150,7 +155,7 @@ def _sanitize_agents(agents: AgentsHistory) -> Tuple[AgentsHistory, List[str]]:
         observed[:, keep],
         np.where(observed[..., None], agents.pose, 0.0)[:, keep],
         np.where(observed[..., None], agents.velocity, 0.0)[:, keep],
-        np.where(observed[..., None], agents.size, 0.0)[:, keep],
+        np.where(observed[..., None], np.abs(agents.size), 0.0)[:, keep],
     )
     return clean, messages
 

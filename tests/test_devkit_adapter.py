@@ -5,6 +5,7 @@ not installed; tests/test_devkit_simulation.py runs nuPlan's run_simulation end 
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -263,3 +264,94 @@ def test_route_repair_can_be_switched_off_and_leaves_a_sound_route_alone(light_s
     sound.compute_planner_trajectory(_planner_input(light_scenario))
     assert not sound.route_repair.changed and sound.route_repair.unresolved == ()
     assert sound._scenes.route_roadblock_ids == tuple(route)
+
+
+# ---------------------------------------------------------------------------------------------- bad observations
+class _MapWithout:
+    """The scenario's map API with some layers missing from every proximity query (or raising for every one)."""
+
+    def __init__(self, map_api, missing=(), raises=False) -> None:
+        self._map_api, self._missing, self._raises = map_api, set(missing), raises
+
+    def get_proximal_map_objects(self, point, radius, layers):
+        if self._raises:
+            raise RuntimeError("map query failed")
+        asked = [layer for layer in layers if layer not in self._missing]
+        found = self._map_api.get_proximal_map_objects(point, radius, asked)
+        return {layer: objects for layer, objects in found.items() if layer not in self._missing}
+
+    def __getattr__(self, name):
+        return getattr(self._map_api, name)
+
+
+def _mutated_tracks(observation, nan_box: bool, duplicate: bool):
+    from nuplan.common.actor_state.agent import Agent
+    from nuplan.common.actor_state.oriented_box import OrientedBox
+    from nuplan.common.actor_state.state_representation import StateSE2
+    from nuplan.common.actor_state.tracked_objects import TrackedObjects
+
+    objects = list(observation.tracked_objects.tracked_objects)
+    agents = [o for o in objects if isinstance(o, Agent)]
+    assert agents, "the scenario has agents to mutate"
+    first = agents[0]
+    if nan_box:
+        box = OrientedBox(StateSE2(math.nan, first.center.y, first.center.heading), first.box.length, math.nan, 1.5)
+        objects[objects.index(first)] = Agent(first.tracked_object_type, box, first.velocity, first.metadata)
+    if duplicate:  # a second object under the first one's track token, 2 m beside it
+        c = first.center
+        box = OrientedBox(StateSE2(c.x + 2.0, c.y, c.heading), first.box.length, first.box.width, 1.5)
+        objects.append(Agent(first.tracked_object_type, box, first.velocity, first.metadata))
+    return DetectionsTracks(TrackedObjects(objects))
+
+
+@pytest.mark.parametrize(
+    "mutation",
+    ["nan_box", "duplicate_token", "nan_box_and_duplicate", "no_crosswalks_or_stop_lines", "no_lanes", "map_raises"],
+)
+def test_mutated_observations_and_map_layers_never_crash_a_step(light_scenario, mutation, caplog):
+    planner = _initialized(_random_planner(), light_scenario)
+    planner_input = _planner_input(light_scenario)
+    history = planner_input.history
+    observations = list(history.observations)
+    if mutation in ("nan_box", "duplicate_token", "nan_box_and_duplicate"):
+        observations = [
+            _mutated_tracks(o, nan_box=mutation != "duplicate_token", duplicate=mutation != "nan_box")
+            for o in observations
+        ]
+    else:
+        missing = {
+            "no_crosswalks_or_stop_lines": [SemanticMapLayer.CROSSWALK, SemanticMapLayer.STOP_LINE],
+            "no_lanes": [SemanticMapLayer.LANE, SemanticMapLayer.LANE_CONNECTOR],
+            "map_raises": [],
+        }[mutation]
+        planner._scenes.map_api = _MapWithout(planner._scenes.map_api, missing, raises=mutation == "map_raises")
+    buffer = SimulationHistoryBuffer.initialize_from_list(
+        len(observations), list(history.ego_states), observations, history.sample_interval
+    )
+    with caplog.at_level(logging.WARNING, logger="nuplan_te_planner"):
+        trajectory = planner.compute_trajectory(
+            PlannerInput(planner_input.iteration, buffer, planner_input.traffic_light_data)
+        )
+    states = trajectory.get_sampled_trajectory()
+    poses = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
+    assert np.isfinite(poses).all()
+    assert trajectory.end_time.time_s - states[0].time_point.time_s >= 8.0 - 1e-9
+    start = light_scenario.initial_ego_state.rear_axle
+    np.testing.assert_allclose(poses[0], [start.x, start.y, start.heading], atol=1e-6)
+    if mutation == "map_raises":
+        assert "could not build the scene" in caplog.text
+    else:
+        report = planner.last_report
+        said = " ".join(report.reasons)
+        if "nan" in mutation:
+            assert "non-finite" in said
+        if mutation == "duplicate_token":  # the copy is ignored: the step is the unmutated one's
+            reference = _initialized(_random_planner(), light_scenario)
+            expected = reference.compute_trajectory(planner_input).get_sampled_trajectory()
+            assert report.decision == reference.last_report.decision
+            np.testing.assert_array_equal(
+                poses, [[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in expected]
+            )
+            assert "repeat an earlier track token" in caplog.text
+        if mutation == "no_lanes":
+            assert "no route lane" in said or "no drivable area" in said

@@ -169,11 +169,18 @@ class SceneBuilder:
         """Per-step ``DetectionsTracks`` -> every tracked object over those steps, by track token (global frame)."""
         steps = len(observations)
         per_step = []
+        repeated = 0
         for observation in observations:
             if not isinstance(observation, DetectionsTracks):
                 raise ValueError(f"TE planner observes DetectionsTracks, got {type(observation).__name__}")
             objects = [o for o in observation.tracked_objects.tracked_objects if o.tracked_object_type in AGENT_TYPE_OF]
+            first = {id(o) for o in {o.track_token: o for o in objects[::-1]}.values()}  # the first of each token
+            if len(first) < len(objects):
+                repeated += len(objects) - len(first)
+                objects = [o for o in objects if id(o) in first]
             per_step.append(objects)
+        if repeated:
+            logger.warning("%d tracked objects repeat an earlier track token of their step: kept the first", repeated)
         tokens: Dict[str, int] = {}
         kinds: List[int] = []
         for objects in per_step:
@@ -212,7 +219,9 @@ class SceneBuilder:
             point, self.drivable_radius_m, [*_DRIVABLE_LAYERS, SemanticMapLayer.STOP_LINE]
         )
         records = [
-            self._lane(obj, layer == SemanticMapLayer.LANE_CONNECTOR) for layer in _LANE_LAYERS for obj in near[layer]
+            self._lane(obj, layer == SemanticMapLayer.LANE_CONNECTOR)
+            for layer in _LANE_LAYERS
+            for obj in near.get(layer, ())
         ]
         lights = {str(d.lane_connector_id): int(d.status.value) for d in traffic_light_data}
         lanes = self._lane_set(records, lights)
@@ -230,7 +239,7 @@ class SceneBuilder:
 
     def _rings_of(self, layer: SemanticMapLayer, objects: Dict[SemanticMapLayer, list]) -> List[np.ndarray]:
         out = []
-        for obj in objects[layer]:
+        for obj in objects.get(layer, ()):  # a map that lacks the layer has none of it
             key = (int(layer), str(obj.id))
             ring = self._rings.get(key)
             if ring is None:

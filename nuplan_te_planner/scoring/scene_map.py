@@ -45,6 +45,10 @@ class MapConfig:
     red_light_box_length_m: float = 1.0
 
 
+#: A polygon of less area [m^2] (a ring folded onto a line, a few centimetres across) holds nothing.
+MIN_POLYGON_AREA_M2 = 1e-3
+
+
 def _rings_to_polygons(rings: PolylineSet) -> np.ndarray:
     """Exterior rings -> valid shapely polygons (vectorised; rings with fewer than 3 points become empty)."""
     if len(rings) == 0:
@@ -112,25 +116,26 @@ class ScoringMap:
         self.lanes = lanes
         self.num_lanes = len(lanes)
         self.warnings: List[str] = []
+        buffered = f"centre lines buffered by {config.lane_half_width_m} m"
         if lanes.polygons is not None:
             self.lane_polygons = _rings_to_polygons(lanes.polygons)
-        else:
-            lines = [
-                shapely.LineString(lanes.centerlines.element(i))
-                if lanes.centerlines.lengths[i] > 1
-                else shapely.Point(lanes.centerlines.element(i)[0])
-                for i in range(len(lanes))
-            ]
-            self.lane_polygons = shapely.buffer(
-                np.array(lines, dtype=object), config.lane_half_width_m, cap_style="flat"
-            )
-            if len(lanes):
+            flat = np.flatnonzero(shapely.area(self.lane_polygons) < MIN_POLYGON_AREA_M2)
+            if len(flat):
+                self.lane_polygons[flat] = self._buffered_centerlines(lanes, flat)
                 self.warnings.append(
-                    f"scene has no lane polygons: using centre lines buffered by {config.lane_half_width_m} m"
+                    f"{len(flat)} lane polygons have no area {[lanes.ids[i] for i in flat]}: using their {buffered}"
                 )
+        else:
+            self.lane_polygons = self._buffered_centerlines(lanes, np.arange(len(lanes)))
+            if len(lanes):
+                self.warnings.append(f"scene has no lane polygons: using {buffered}")
         shapely.prepare(self.lane_polygons)  # point-in-lane tests query with them (see lanes_containing)
 
         drivable = _rings_to_polygons(scene.map.drivable_area)
+        flat = shapely.area(drivable) < MIN_POLYGON_AREA_M2
+        if flat.any():
+            drivable = drivable[~flat]
+            self.warnings.append(f"ignored {int(flat.sum())} drivable-area rings that have no area")
         if len(drivable) == 0 and len(lanes):
             drivable = self.lane_polygons
         self.drivable_polygons = drivable
@@ -145,6 +150,16 @@ class ScoringMap:
         if self.route_path is None:
             self.warnings.append("no route lane found near the ego: progress is measured along the ego's heading")
         self.red_light_corners = self._red_light_boxes()
+
+    def _buffered_centerlines(self, lanes, indices: np.ndarray) -> np.ndarray:
+        """Lane polygons for ``indices`` from their centre lines (a point for a one-point line), buffered."""
+        lines = [
+            shapely.LineString(lanes.centerlines.element(i))
+            if lanes.centerlines.lengths[i] > 1
+            else shapely.Point(lanes.centerlines.element(i)[0])
+            for i in indices
+        ]
+        return shapely.buffer(np.array(lines, dtype=object), self.config.lane_half_width_m, cap_style="flat")
 
     # ----------------------------------------------------------------------------------------------- lanes
     def _pad_centerlines(self, centerlines: PolylineSet) -> None:
