@@ -10,6 +10,8 @@ TORCH_SPEC ?= torch==2.13.0
 CHECKPOINT ?=
 # The demo's TE gate: synth14 (calibrated for the shipped checkpoint), the paper's 30,28, or none
 THRESHOLDS ?= synth14
+# The demo's agent forecasts for the scorer: hedged (the shipped checkpoint's best), most_likely, weighted, constant_velocity
+FORECAST ?= hedged
 # make fuzz: hypothesis's seed (another seed, other cases)
 FUZZ_SEED ?= 0
 # make train: minutes per piece (empty: to the end); run it again to continue where it stopped
@@ -38,7 +40,7 @@ bench:
 
 # The project's main job: the TE planner on one scenario of each Synth14 type in all three challenges, then pictures.
 demo:
-	$(PYTHON) -m nuplan_te_planner.cli simulate --planner te_planner --scenarios-per-type 1 --seed 0 --workers 2 --thresholds $(THRESHOLDS) --out results/demo $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(PYTHON) -m nuplan_te_planner.cli simulate --planner te_planner --scenarios-per-type 1 --seed 0 --workers 2 --thresholds $(THRESHOLDS) --forecast-mode $(FORECAST) --out results/demo $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 	$(PYTHON) -m nuplan_te_planner.cli render --type waiting_for_pedestrian_to_cross --seed 0 --thresholds $(THRESHOLDS) --out results/demo/pictures $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 # The TE planner on Synth14 through nuPlan's own run_simulation, all three challenges (needs nuplan-devkit installed).

@@ -44,6 +44,7 @@ class FuzzStats:
     mutations: Counter = dataclasses.field(default_factory=Counter)
     outcomes: Counter = dataclasses.field(default_factory=Counter)
     step_ms: List[float] = dataclasses.field(default_factory=list)
+    utm_deviation_m: float = 0.0  # the largest trajectory change [m] under the UTM offset
 
     def summary(self) -> List[str]:
         if not self.mutations:
@@ -54,6 +55,7 @@ class FuzzStats:
         if self.step_ms:
             p50, p99 = np.percentile(self.step_ms, [50, 99])
             lines.append(f"fuzz: plan() step time over {len(self.step_ms)} steps: p50 {p50:.1f} ms, p99 {p99:.1f} ms")
+        lines.append(f"fuzz: largest trajectory change under the UTM offset {1000 * self.utm_deviation_m:.4f} mm")
         return lines
 
 
@@ -199,7 +201,7 @@ def agent_non_finite(scene: Scene, data) -> Tuple[Scene, str]:
     field = data.draw(st.sampled_from(("pose", "velocity", "size")), label="field")
     now = data.draw(st.booleans(), label="current step")
     values = getattr(a, field).copy()
-    t = -1 if now else data.draw(st.integers(0, a.steps - 2), label="past step")
+    t = -1 if now or a.steps == 1 else data.draw(st.integers(0, a.steps - 2), label="past step")
     values[t, i, data.draw(st.integers(0, values.shape[-1] - 1), label="component")] = data.draw(
         st.sampled_from([math.nan, math.inf, -math.inf]), label="value"
     )

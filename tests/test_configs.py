@@ -48,13 +48,19 @@ def test_preset_thresholds_and_options(name):
     assert preset.freeze_ego is False
 
 
+#: What the Synth14 preset sets apart from the thresholds: forecasts hedged by constant velocity, which score best
+#: with the shipped checkpoint in closed loop (docs/results.md).
+SYNTH14_OPTIONS = {"forecast_mode": "hedged"}
+
+
 def test_presets_differ_only_in_thresholds_and_name():
     def options(name):
         preset = OmegaConf.to_container(_preset(name), resolve=False)
         return {k: v for k, v in preset.items() if k not in ("thresholds", "planner_name")}
 
     for name in PRESET_THRESHOLDS:
-        assert options(name) == options("te_gameformer"), name
+        expected = {**options("te_gameformer"), **(SYNTH14_OPTIONS if name == "te_gameformer_synth14" else {})}
+        assert options(name) == expected, name
 
 
 def test_synth14_scenario_filter_lists_every_family():

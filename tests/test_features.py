@@ -215,3 +215,26 @@ def test_bad_scene_data_is_refused_with_a_clear_error():
         AgentsHistory(
             ("a", "a"), [0, 0], np.ones((1, 2), bool), np.zeros((1, 2, 3)), np.zeros((1, 2, 2)), np.zeros((1, 2, 2))
         )
+
+
+def test_a_lane_and_an_agent_pointing_straight_back_keep_their_heading_under_rounding_noise():
+    """Oncoming lanes and traffic are headed straight back in the ego frame; rounding noise of the order of UTM
+    coordinates' (1e-9 m) must not flip their heading feature between -pi and pi (a 2 pi jump of the input)."""
+
+    def features(noise_m: float):
+        oncoming = PolylineSet.from_arrays([[[297.0, 460.0], [297.0 - noise_m, 400.0]]])  # southwards
+        lanes = LaneSet(("oncoming",), oncoming, [3], [False], [False], [np.nan], ("rb",))
+        spec = [("car", AgentType.VEHICLE, (296.5, 430.0, -HEADING + noise_m), (0.0, -5.0))]
+        return FeatureBuilder().build(scene(agent_specs=spec, lanes=lanes)).arrays
+
+    exact, left, right = features(0.0), features(1e-9), features(-1e-9)
+    for noisy in (left, right):
+        np.testing.assert_allclose(
+            noisy["map_lanes"][0, :, LaneFeature.HEADING], exact["map_lanes"][0, :, LaneFeature.HEADING], atol=1e-6
+        )
+        np.testing.assert_allclose(
+            noisy["neighbor_agents_past"][0, :, NeighborFeature.HEADING],
+            exact["neighbor_agents_past"][0, :, NeighborFeature.HEADING],
+            atol=1e-6,
+        )
+    assert abs(abs(exact["map_lanes"][0, 0, LaneFeature.HEADING]) - math.pi) < 1e-6

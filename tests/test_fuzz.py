@@ -94,8 +94,10 @@ def test_a_mutated_scene_is_planned_safely(planner, family, seed, step_offset, n
 
     moved, _ = _plan(planner, translated(scene, UTM_OFFSET_M))
     assert moved.report.decision == report.decision
-    np.testing.assert_allclose(moved.trajectory.pose[:, :2] - UTM_OFFSET_M, trajectory.pose[:, :2], rtol=0, atol=1e-3)
-    np.testing.assert_allclose(moved.trajectory.pose[:, 2], trajectory.pose[:, 2], rtol=0, atol=1e-4)  # 1 mm / 10 m
+    deviation = np.linalg.norm(moved.trajectory.pose[:, :2] - UTM_OFFSET_M - trajectory.pose[:, :2], axis=-1)
+    STATS.utm_deviation_m = max(STATS.utm_deviation_m, float(deviation.max()))
+    assert deviation.max() <= 1e-3, deviation.max()
+    np.testing.assert_allclose(moved.trajectory.pose[:, 2], trajectory.pose[:, 2], rtol=0, atol=1e-4)
     STATS.outcomes[
         report.decision + (" (a mutation refused by the constructor)" if REFUSED in expectations else "")
     ] += 1

@@ -1,4 +1,4 @@
-# TE planner preset: Synth14 with the shipped checkpoint (thresholds calibrated for it: half of the active neighbours frozen before each level, checkpoints/MODEL_CARD.md).
+# TE planner preset: Synth14 with the shipped checkpoint (thresholds calibrated for it: half of the active neighbours frozen before each level; forecasts hedged by constant velocity; checkpoints/MODEL_CARD.md).
 # thresholds = [T^0, T^1]: before game level k an agent whose Trajectory Entropy at level k-1 is below T^(k-1) is frozen.
 # Any field can be overridden on the command line, e.g. planner.te_gameformer_synth14.thresholds=[35,30].
 te_gameformer_synth14:
@@ -10,7 +10,7 @@ te_gameformer_synth14:
   freeze_ego: false                   # the ego's modes are the candidates: keep decoding it (see README)
   entropy_normalization: step         # step (paper, eq. 10) | displacement | final (section 4.4.2 ablation)
   candidate_sources: [ego_modes, planner_plan, centerline]
-  forecast_mode: most_likely          # most_likely | weighted | constant_velocity | hedged
+  forecast_mode: hedged               # the worst of the model's most likely mode and constant velocity (best with this checkpoint) | most_likely | weighted | constant_velocity
   hybrid_horizon_s: null              # e.g. 2.0: PDM-Hybrid's output, winner to 2 s then the learned plan
   device: cpu                         # or cuda
   torch_threads: null                 # intra-op threads; null keeps torch's default

@@ -33,7 +33,7 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 import torch
 
-from nuplan_te_planner.angles import wrap_angle
+from nuplan_te_planner.angles import feature_heading
 from nuplan_te_planner.features.layout import INPUT_NAMES, EgoFeature, LaneFeature, NeighborFeature
 from nuplan_te_planner.scene import AgentType, PolylineSet, Scene, TrafficLightStatus
 
@@ -137,7 +137,7 @@ def resample_polylines(polylines: PolylineSet, points: int) -> np.ndarray:
 def polyline_headings(local_xy: np.ndarray) -> np.ndarray:
     """``(E, P, 2)`` -> ``(E, P)`` heading of each segment; the last point repeats the one before."""
     d = np.diff(local_xy, axis=1)
-    heading = np.arctan2(d[..., 1], d[..., 0])
+    heading = feature_heading(np.arctan2(d[..., 1], d[..., 0]))
     return np.concatenate([heading, heading[:, -1:]], axis=1)
 
 
@@ -184,7 +184,7 @@ class FeatureBuilder:
         pose = _last_steps(scene.ego.pose, steps)
         out = np.zeros((steps, len(EgoFeature)), dtype=np.float32)
         out[:, EgoFeature.X : EgoFeature.Y + 1] = to_ego_frame(pose[:, :2], anchor)
-        out[:, EgoFeature.HEADING] = wrap_angle(pose[:, 2] - anchor[2])
+        out[:, EgoFeature.HEADING] = feature_heading(pose[:, 2] - anchor[2])
         out[:, EgoFeature.VX : EgoFeature.VY + 1] = _last_steps(scene.ego.velocity_body, steps)
         out[:, EgoFeature.AX : EgoFeature.AY + 1] = _last_steps(scene.ego.acceleration_body, steps)
         return out
@@ -216,7 +216,7 @@ class FeatureBuilder:
             time_s = scene.ego.time_s[-1] + 0.1 * (np.arange(steps) - (steps - 1))
 
         local_xy = to_ego_frame(pose[..., :2], anchor)  # (T, A, 2)
-        local_heading = wrap_angle(pose[..., 2] - anchor[2])
+        local_heading = feature_heading(pose[..., 2] - anchor[2])
 
         distance = np.linalg.norm(local_xy[-1], axis=-1)
         nearest = np.argsort(distance, kind="stable")[: cfg.num_neighbors]
