@@ -1,10 +1,12 @@
-"""Angle wrapping, the one place for it. Both functions take floats, numpy arrays or torch tensors [rad].
+"""Angle wrapping, the one place for it. The functions take floats, numpy arrays or torch tensors [rad]
+(:func:`feature_heading`: floats and numpy arrays).
 
-Two conventions, each matching the nuPlan code it mirrors; they differ only at the edge of the turn:
+Two conventions, each matching the nuPlan code it mirrors (they differ only at the edge of the turn), and a variant
+of the first for the model's features:
 
 * :func:`wrap_angle` to ``[-pi, pi]`` through ``atan2(sin, cos)`` (``pi`` stays ``pi``; at an odd multiple of pi the
   rounding of ``sin`` picks the sign): the headings of nuPlan's feature transforms
-  (``convert_absolute_to_relative_poses``), hence of the model's inputs and training targets.
+  (``convert_absolute_to_relative_poses``), hence of the training targets.
 * :func:`feature_heading`: :func:`wrap_angle` with its cut moved just below ``-pi`` (to ``-pi + 1e-6``), for the
   model's ego-frame heading features: a direction straight back (an opposite lane, oncoming traffic on an
   axis-aligned map) then does not flip between ``-pi`` and ``pi`` on rounding noise (e.g. of UTM coordinates).
