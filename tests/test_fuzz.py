@@ -50,13 +50,16 @@ def planner(model):
 def _plan(planner, scene):
     handler = _Messages()
     logger = logging.getLogger("nuplan_te_planner")
+    level = logger.level  # the command line quiets the package's logger; here every warning must come through
     logger.addHandler(handler)
+    logger.setLevel(logging.WARNING)
     try:
         start = time.perf_counter()
         result = planner.plan(scene)
         STATS.step_ms.append((time.perf_counter() - start) * 1000.0)
     finally:
         logger.removeHandler(handler)
+        logger.setLevel(level)
     return result, handler.messages
 
 

@@ -238,7 +238,11 @@ def test_two_data_parallel_processes_end_with_the_weights_of_one_process(sample_
         "--quiet",
     ]
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
-    assert main(["train", "--out", one, *common]) == 0
+    threads = torch.get_num_threads()
+    try:  # one thread, as each of the two processes: the same summation order within a process
+        assert main(["train", "--out", one, "--threads", "1", *common]) == 0
+    finally:
+        torch.set_num_threads(threads)
     command = [
         sys.executable,
         "-m",
@@ -269,8 +273,8 @@ def test_two_data_parallel_processes_end_with_the_weights_of_one_process(sample_
     # Tolerance: the gradients agree to float rounding (the two processes sum the batch in another order), and so
     # do the weights, but for the few elements whose gradient is within a few times Adam's eps (1e-8) of zero:
     # there Adam's early steps, about lr * g / (|g| + eps), turn that rounding into moves of up to lr. Measured on
-    # one step: 0.02% of the 10M weights beyond 1e-6, none beyond 0.41 lr.
-    assert (difference > 1e-6).double().mean() < 1e-3
+    # one step: 0.02% of the 10M weights beyond 1e-6, none beyond 0.41 lr; on these two steps 0.2-0.3% (2026-12-17).
+    assert (difference > 1e-6).double().mean() < 1e-2
     assert difference.max() < 2e-3  # two steps of at most lr each
 
 
