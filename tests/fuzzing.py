@@ -176,17 +176,7 @@ def route_one_point_lane(scene: Scene, data) -> Tuple[Scene, str]:
 
 # ------------------------------------------------------------------------------------------------ agents
 def _replace_agents(scene: Scene, **fields) -> Scene:
-    a = scene.agents
-    values = dict(
-        track_tokens=a.track_tokens,
-        agent_type=a.agent_type,
-        observed=a.observed,
-        pose=a.pose,
-        velocity=a.velocity,
-        size=a.size,
-    )
-    values.update(fields)
-    return dataclasses.replace(scene, agents=AgentsHistory(**values))
+    return dataclasses.replace(scene, agents=dataclasses.replace(scene.agents, **fields))  # validated again
 
 
 def agents_none(scene: Scene, data) -> Tuple[Scene, str]:
@@ -303,16 +293,7 @@ def agent_on_ego(scene: Scene, data) -> Tuple[Scene, str]:
 
 # ------------------------------------------------------------------------------------------------ ego
 def _replace_ego(scene: Scene, **fields) -> Scene:
-    e = scene.ego
-    values = dict(
-        time_s=e.time_s,
-        pose=e.pose,
-        velocity_body=e.velocity_body,
-        acceleration_body=e.acceleration_body,
-        steering_angle=e.steering_angle,
-    )
-    values.update(fields)
-    return dataclasses.replace(scene, ego=EgoHistory(**values))
+    return dataclasses.replace(scene, ego=dataclasses.replace(scene.ego, **fields))  # validated again
 
 
 def ego_speed(scene: Scene, data) -> Tuple[Scene, str]:
