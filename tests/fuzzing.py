@@ -15,7 +15,7 @@ import dataclasses
 import functools
 import math
 from collections import Counter
-from typing import Callable, Dict, List, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 from hypothesis import strategies as st
@@ -179,15 +179,21 @@ def _replace_agents(scene: Scene, **fields) -> Scene:
     return dataclasses.replace(scene, agents=dataclasses.replace(scene.agents, **fields))  # validated again
 
 
+def _pick_agent(scene: Scene, data) -> Optional[int]:
+    """One of the scene's agents (None where it has none)."""
+    if len(scene.agents) == 0:
+        return None
+    return data.draw(st.integers(0, len(scene.agents) - 1), label="agent")
+
+
 def agents_none(scene: Scene, data) -> Tuple[Scene, str]:
     return dataclasses.replace(scene, agents=AgentsHistory.empty(scene.agents.steps)), OK
 
 
 def agent_non_finite(scene: Scene, data) -> Tuple[Scene, str]:
-    a = scene.agents
-    if len(a) == 0:
+    a, i = scene.agents, _pick_agent(scene, data)
+    if i is None:
         return scene, OK
-    i = data.draw(st.integers(0, len(a) - 1), label="agent")
     field = data.draw(st.sampled_from(("pose", "velocity", "size")), label="field")
     now = data.draw(st.booleans(), label="current step")
     values = getattr(a, field).copy()
@@ -200,10 +206,9 @@ def agent_non_finite(scene: Scene, data) -> Tuple[Scene, str]:
 
 
 def agent_huge(scene: Scene, data) -> Tuple[Scene, str]:
-    a = scene.agents
-    if len(a) == 0:
+    a, i = scene.agents, _pick_agent(scene, data)
+    if i is None:
         return scene, OK
-    i = data.draw(st.integers(0, len(a) - 1), label="agent")
     field = data.draw(st.sampled_from(("position", "velocity", "size")), label="field")
     value = data.draw(st.sampled_from([1e6, -1e6, 1e12]), label="value")
     pose, velocity, size = a.pose.copy(), a.velocity.copy(), a.size.copy()
@@ -212,10 +217,9 @@ def agent_huge(scene: Scene, data) -> Tuple[Scene, str]:
 
 
 def agent_box_size(scene: Scene, data) -> Tuple[Scene, str]:
-    a = scene.agents
-    if len(a) == 0:
+    a, i = scene.agents, _pick_agent(scene, data)
+    if i is None:
         return scene, OK
-    i = data.draw(st.integers(0, len(a) - 1), label="agent")
     size = a.size.copy()
     size[:, i] = data.draw(st.sampled_from([(0.0, 0.0), (-4.5, 1.8), (4.5, -1.8), (0.0, 1.8)]), label="size")
     negative = (size[:, i] < 0).any() and a.observed[:, i].any()
@@ -224,10 +228,9 @@ def agent_box_size(scene: Scene, data) -> Tuple[Scene, str]:
 
 def agent_duplicates(scene: Scene, data) -> Tuple[Scene, str]:
     """A track token repeated (an adapter may hand that over: the constructor's check is bypassed)."""
-    a = scene.agents
-    if len(a) == 0:
+    a, i = scene.agents, _pick_agent(scene, data)
+    if i is None:
         return scene, OK
-    i = data.draw(st.integers(0, len(a) - 1), label="agent")
     tokens = a.track_tokens + (a.track_tokens[i],)
     take = np.concatenate([np.arange(len(a)), [i]])
     pose = a.pose[:, take].copy()
