@@ -28,6 +28,7 @@ CHECKPOINT_HELP = (
 )
 
 
+DEVICE_HELP = "the model's torch device: cpu, cuda, cuda:N (the scorer runs on the CPU)"
 THRESHOLDS_HELP = "TE gate: T0,T1 (e.g. the paper's 30,28), 'synth14' (calibrated for the shipped checkpoint) or none"
 
 
@@ -46,7 +47,13 @@ def _simulate(args: argparse.Namespace) -> int:
 
     challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
     spec = PlannerSpec(
-        args.planner, args.checkpoint, args.thresholds, args.forecast_mode, args.hybrid_horizon, args.candidate_sources
+        args.planner,
+        args.checkpoint,
+        args.thresholds,
+        args.forecast_mode,
+        args.hybrid_horizon,
+        args.candidate_sources,
+        args.device,
     )
     results = run_suite(
         spec, challenges, args.scenarios_per_type, args.seed, args.types, args.workers, progress=not args.quiet
@@ -70,7 +77,7 @@ def _render(args: argparse.Namespace) -> int:
     from nuplan_te_planner.scenarios.families import generate
     from nuplan_te_planner.viz.bev import record_run, render
 
-    planner = TEPlannerAdapter.build(args.checkpoint, PlannerConfig(thresholds=args.thresholds))
+    planner = TEPlannerAdapter.build(args.checkpoint, PlannerConfig(thresholds=args.thresholds, device=args.device))
     recorded = record_run(generate(args.type, args.seed), planner, args.challenge)
     for path in render(recorded, args.out, every_s=args.every, gif=args.gif):
         print(path)
@@ -317,6 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SOURCE",
         help="the TE planner's candidates: ego_modes planner_plan centerline (default: all three)",
     )
+    sim.add_argument("--device", default="cpu", help=DEVICE_HELP)
     sim.add_argument("--out", default="results/synth14")
     sim.add_argument("--quiet", action="store_true")
     sim.set_defaults(func=_simulate)
@@ -328,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0), help=THRESHOLDS_HELP)
     ren.add_argument("--every", type=float, default=3.0, help="seconds between frames")
     ren.add_argument("--gif", action="store_true")
+    ren.add_argument("--device", default="cpu", help=DEVICE_HELP)
     ren.add_argument("--out", default="results/render")
     ren.set_defaults(func=_render)
     nup = sub.add_parser("nuplan", help="nuPlan's run_simulation with planner=te_gameformer (needs nuplan-devkit)")

@@ -57,17 +57,27 @@ from nuplan_te_planner.scoring import (
     MapConfig,
     ProposalConfig,
     ScorerConfig,
-    ScoringMap,
+    ScoringMapCache,
     centerline_proposals,
     constant_velocity_forecasts,
     model_forecasts,
 )
 from nuplan_te_planner.scoring.forecasts import headings_from_positions
+from nuplan_te_planner.scoring.scorer import METRIC_GROUPS
+from nuplan_te_planner.timing import timed
 
 logger = logging.getLogger(__name__)
 
 CANDIDATE_SOURCES = ("ego_modes", "planner_plan", "centerline")
 DECISIONS = ("scored", "emergency_stop", "fallback_stop")
+#: The keys of :attr:`PlanReport.timings_ms` [ms]: features, the gated forward, the agents' forecasts, the map
+#: geometry (cached across steps), the candidates (ego modes, plan, centre-line proposals), the LQR + bicycle
+#: rollouts, the metrics (and each metric group), everything after the model (``scoring``), the whole step.
+PLAN_STAGES = (
+    ("features", "model", "forecasts", "map", "candidates", "rollouts", "metrics")
+    + METRIC_GROUPS
+    + ("scoring", "total")
+)
 #: Candidates whose totals differ by less than this are tied (the totals are in [0, 1]; float noise is ~1e-11).
 SCORE_TIE_TOLERANCE = 1e-9
 
@@ -214,7 +224,8 @@ class PlanReport:
     :param agent_entropy: ``(levels, len(agent_tokens))`` TE of each decoded agent per game level.
     :param frozen_after_level: per decoded agent, the level whose output it kept (-1: never frozen).
     :param agent_decodes: agent-decodes the gated decoder ran.
-    :param timings_ms: ``features``, ``model``, ``scoring`` and ``total`` wall time.
+    :param timings_ms: wall time [ms] of each stage of :data:`PLAN_STAGES` that ran (a step that scores nothing has
+        no rollouts and metrics).
     :param reasons: what was logged (fallbacks, dropped agents, map gaps).
     :param candidate_poses: ``(C, 81, 3)`` the candidates (rear axle, global frame), for inspection and pictures.
     :param forecast_tokens: / :param forecast_pose: ``(A, M, T + 1, 3)`` the agents' futures the scorer used.
@@ -291,6 +302,8 @@ class TEPlanner:
         self.model.set_gate(config.gate)
         self.features = FeatureBuilder(config.features)
         self.scorer = CandidateScorer(config.scorer, config.vehicle)
+        # the map geometry of recent steps (consecutive steps mostly see the same map elements)
+        self.scoring_maps = ScoringMapCache()
 
     def set_thresholds(self, thresholds: Optional[Tuple[float, ...]]) -> None:
         """Change the TE gate thresholds between steps (e.g. per scenario)."""
@@ -313,27 +326,49 @@ class TEPlanner:
         t1 = time.perf_counter()
         report.timings_ms["model"] = (t1 - t0) * 1000.0 - report.timings_ms.get("features", 0.0)
 
-        candidates, sources, prior = [], [], []
         scoring_steps = int(round(cfg.scorer.horizon_s / cfg.dt_s))
         forecast_steps = max(scoring_steps, 1)
-        if outputs is not None and cfg.forecast_mode != "constant_velocity":
-            level = outputs["level"]
-            forecasts = model_forecasts(
-                scene,
-                features.neighbor_index,
-                level["positions"][1:],
-                level["scores"][1:],
-                cfg.forecast_mode,
-                forecast_steps,
-                cfg.dt_s,
-            )
-        else:
-            forecasts = constant_velocity_forecasts(scene, forecast_steps, cfg.dt_s)
+        timings = report.timings_ms
+        with timed(timings, "forecasts"):
+            if outputs is not None and cfg.forecast_mode != "constant_velocity":
+                level = outputs["level"]
+                forecasts = model_forecasts(
+                    scene,
+                    features.neighbor_index,
+                    level["positions"][1:],
+                    level["scores"][1:],
+                    cfg.forecast_mode,
+                    forecast_steps,
+                    cfg.dt_s,
+                )
+            else:
+                forecasts = constant_velocity_forecasts(scene, forecast_steps, cfg.dt_s)
         report.forecast_tokens, report.forecast_pose = forecasts.track_tokens, forecasts.pose
-        scoring_map = ScoringMap(scene, cfg.map)
+        with timed(timings, "map"):
+            scoring_map = self.scoring_maps.get(scene, cfg.map)
         for message in scoring_map.warnings:
             self._note(report, message)
 
+        with timed(timings, "candidates"):
+            candidates, sources, prior, plan_pose = self._candidates(scene, outputs, forecasts, scoring_map, steps)
+        trajectory = self._choose(scene, ego_state, times, candidates, sources, prior, forecasts, scoring_map, report)
+        if cfg.hybrid_horizon_s is not None and report.decision == "scored" and plan_pose is not None:
+            learned = PlannedTrajectory.from_poses(times, plan_pose, ego_state.speed_mps)
+            if learned.is_finite():
+                trajectory = trajectory.switched_to(learned, int(round(cfg.hybrid_horizon_s / cfg.dt_s)))
+                report.hybrid_tail = True
+            else:
+                self._note(report, "the planner head's plan is not finite; the winner is returned throughout")
+        t2 = time.perf_counter()
+        report.timings_ms["scoring"] = (t2 - t1) * 1000.0
+        report.timings_ms["total"] = (t2 - start) * 1000.0
+        return PlanResult(trajectory, report)
+
+    def _candidates(self, scene, outputs, forecasts, scoring_map, steps: int):
+        """The candidate trajectories ``[(n, steps + 1, 3)]`` (rear axle, global frame) of the configured sources,
+        their sources and tie-break priors, and the planner head's plan ``(steps + 1, 3)`` (None without it)."""
+        cfg = self.config
+        candidates, sources, prior = [], [], []
         anchor = scene.ego.current_pose
         if outputs is not None and "ego_modes" in cfg.candidate_sources:
             xy = _to_global(outputs["level"]["positions"][0, :, :steps], anchor)
@@ -345,7 +380,7 @@ class TEPlanner:
             probability /= probability.sum()
             sources += ["ego_modes"] * len(xy)
             prior.append(probability)
-        plan_pose = None  # the planner head's plan, (steps + 1, 3) rear axle, global frame
+        plan_pose = None
         if outputs is not None and ("planner_plan" in cfg.candidate_sources or cfg.hybrid_horizon_s is not None):
             plan = outputs["plan"][:steps]
             xy = np.concatenate([anchor[None, :2], _to_global(plan[:, :2], anchor)], 0)
@@ -360,18 +395,7 @@ class TEPlanner:
                 candidates.append(proposals)
                 sources += ["centerline"] * len(proposals)
                 prior.append(np.zeros(len(proposals)))
-        trajectory = self._choose(scene, ego_state, times, candidates, sources, prior, forecasts, scoring_map, report)
-        if cfg.hybrid_horizon_s is not None and report.decision == "scored" and plan_pose is not None:
-            learned = PlannedTrajectory.from_poses(times, plan_pose, ego_state.speed_mps)
-            if learned.is_finite():
-                trajectory = trajectory.switched_to(learned, int(round(cfg.hybrid_horizon_s / cfg.dt_s)))
-                report.hybrid_tail = True
-            else:
-                self._note(report, "the planner head's plan is not finite; the winner is returned throughout")
-        t2 = time.perf_counter()
-        report.timings_ms["scoring"] = (t2 - t1) * 1000.0
-        report.timings_ms["total"] = (t2 - start) * 1000.0
-        return PlanResult(trajectory, report)
+        return candidates, sources, prior, plan_pose
 
     def _note(self, report: PlanReport, message: str) -> None:
         logger.warning(message)
@@ -433,8 +457,10 @@ class TEPlanner:
         if not finite.any():
             return self._stop(scene, ego_state, times, scoring_map, report, "fallback_stop")
         scoring_steps = int(round(cfg.scorer.horizon_s / cfg.dt_s))
-        rollout = simulate_tracking(poses, ego_state, scoring_steps, cfg.lqr, cfg.bicycle, cfg.vehicle)
-        scores = self.scorer.score(rollout, forecasts, scoring_map)
+        with timed(report.timings_ms, "rollouts"):
+            rollout = simulate_tracking(poses, ego_state, scoring_steps, cfg.lqr, cfg.bicycle, cfg.vehicle)
+        with timed(report.timings_ms, "metrics"):
+            scores = self.scorer.score(rollout, forecasts, scoring_map, timings_ms=report.timings_ms)
         total = np.where(finite, np.nan_to_num(scores.total, nan=0.0), -1.0)
         report.scores = scores
         # the best total, ties (to SCORE_TIE_TOLERANCE: rounding noise, e.g. of UTM-scale coordinates) broken by the

@@ -34,11 +34,18 @@ def test_train_bench_times_the_padded_loop_against_the_streaming_trainer(capsys)
     assert all(float(row.split("|")[3]) > 0 for row in rows)
 
 
-def test_planner_bench_times_the_model_stage_with_and_without_the_trim(capsys):
+def test_planner_bench_times_every_stage_on_sparse_and_dense_scenes_and_the_trim(capsys):
     from nuplan_te_planner.benchmarks import planner_bench
 
-    planner_bench.main(
-        ["--agents", "10", "--runs", "1", "--warmup", "0", "--synth14-runs", "1", "--types", "changing_lane"]
-    )
+    planner_bench.main(["--runs", "1", "--warmup", "0", "--synth14-runs", "1", "--types", "changing_lane"])
     out = capsys.readouterr().out
     assert "Synth14 model stage" in out and "trimmed / padded" in out
+    rows = {line.split()[0] + " " + line.split()[1]: line for line in out.splitlines() if line.strip()}
+    assert "traffic 10" in rows and "traffic 40" in rows
+    dense = [line for line in out.splitlines() if line.strip().startswith("city grid") and "/ traffic" not in line]
+    assert len(dense) == 2  # a stage row and a metric-group row
+    agents, lanes = map(int, dense[0].split()[2].split("/"))
+    assert agents == 45 and 50 <= lanes <= 75
+    stage_cells = dense[0].split()[5:]  # features ... total, total p90
+    assert len(stage_cells) == len(planner_bench.STAGE_COLUMNS) + 1 and all(float(c) >= 0 for c in stage_cells)
+    assert "/ traffic 20 step median" in out

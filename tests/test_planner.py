@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from nuplan_te_planner.model import GameFormer
-from nuplan_te_planner.planner import CANDIDATE_SOURCES, PlannerConfig, TEPlanner
+from nuplan_te_planner.planner import CANDIDATE_SOURCES, PLAN_STAGES, PlannerConfig, TEPlanner
 from nuplan_te_planner.scenarios import AgentSpec, RoadSpec, make_scene, traffic_scene
 from nuplan_te_planner.scene import AgentsHistory, AgentType, LaneSet, MapContext, Scene, TrafficLightStatus
+from nuplan_te_planner.scoring import METRIC_GROUPS
 
 RULES = PlannerConfig(candidate_sources=("centerline",), forecast_mode="constant_velocity")
 
@@ -43,7 +44,12 @@ def test_plan_reports_candidates_entropy_and_timings(planner):
     assert report.agent_tokens[0] == "ego" and len(report.agent_tokens) == 11
     assert report.frozen_after_level.shape == (len(report.agent_tokens),)
     assert report.frozen_after_level[0] == -1  # the ego is never frozen by default
-    assert set(report.timings_ms) == {"features", "model", "scoring", "total"}
+    assert set(report.timings_ms) == set(PLAN_STAGES)
+    timings = report.timings_ms
+    after_model = sum(timings[k] for k in ("forecasts", "map", "candidates", "rollouts", "metrics"))
+    assert 0 < after_model <= timings["scoring"] + 1e-6
+    assert sum(timings[k] for k in METRIC_GROUPS) <= timings["metrics"] + 1e-6
+    assert timings["features"] + timings["model"] + timings["scoring"] <= timings["total"] + 1e-6
     assert report.decision in ("scored", "emergency_stop", "fallback_stop")
 
 
@@ -308,3 +314,43 @@ def test_an_agent_overlapping_the_ego_now_is_ignored_as_nuplan_does(model):
     assert_safe_trajectory(result, scene)
     assert result.report.decision == "scored", result.report.reasons
     assert result.trajectory.pose[-1, 0] - scene.ego.current_pose[0] > 30.0
+
+
+def _plan_summary(result):
+    report = result.report
+    return report.decision, report.chosen, result.trajectory.pose, report.agent_entropy
+
+
+def test_the_model_stage_makes_no_tensor_off_the_configured_device():
+    """The ``device: cuda`` code path, checked on a CPU: with torch's default device set to ``meta``, a tensor that
+    the features, the model or the planner made without the configured device would be a meta tensor, which fails
+    (or gives garbage values) when it meets the real ones; so the plan must equal the one under the usual default."""
+    from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT
+
+    scene = traffic_scene(20, seed=3)
+    planner = TEPlanner(checkpoint_path=str(SHIPPED_CHECKPOINT), config=PlannerConfig(device="cpu"))
+    reference = _plan_summary(planner.plan(scene))
+    torch.set_default_device("meta")
+    try:
+        result = planner.plan(scene)
+    finally:
+        torch.set_default_device("cpu")
+    assert not result.report.reasons  # in particular no "model failed"
+    got = _plan_summary(result)
+    assert got[:2] == reference[:2]
+    np.testing.assert_array_equal(got[2], reference[2])
+    np.testing.assert_array_equal(got[3], reference[3])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: the CUDA run is checked where one is")
+def test_the_planner_on_cuda_plans_as_on_the_cpu():
+    from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT
+
+    scene = traffic_scene(20, seed=3)
+    results = [
+        TEPlanner(checkpoint_path=str(SHIPPED_CHECKPOINT), config=PlannerConfig(device=device)).plan(scene)
+        for device in ("cpu", "cuda")
+    ]
+    assert all(r.report.decision == "scored" and not r.report.reasons for r in results)
+    assert results[0].report.chosen == results[1].report.chosen
+    np.testing.assert_allclose(results[1].trajectory.pose, results[0].trajectory.pose, atol=1e-3)

@@ -11,6 +11,7 @@ from nuplan_te_planner.scene import AgentType, TrafficLightStatus
 from nuplan_te_planner.scoring import (
     AgentForecasts,
     CandidateScorer,
+    MapConfig,
     ScorerConfig,
     ScoringMap,
     constant_velocity_forecasts,
@@ -169,3 +170,51 @@ def test_hedged_forecasts_are_the_most_likely_mode_and_constant_velocity():
     np.testing.assert_array_equal(hedged.pose[1, 1], constant.pose[1, 0])  # the other: constant velocity only
     np.testing.assert_allclose(hedged.probability.sum(axis=1), 1.0)
     assert hedged.from_model.tolist() == [True, False]
+
+
+def test_map_cache_shares_geometry_between_steps_with_the_same_map_and_rebuilds_on_any_change():
+    import dataclasses
+
+    from nuplan_te_planner.scoring import ScoringMapCache
+
+    road = RoadSpec(junction_at_m=30.0, junction_light=TrafficLightStatus.RED)
+    scene = make_scene(ego_speed_mps=8.0, road=road)
+    later = make_scene(ego_xy=(5.0, 0.0), ego_speed_mps=8.0, road=road)  # the ego has moved, the map has not
+    cache = ScoringMapCache(size=2)
+    first, second = cache.get(scene), cache.get(later)
+    assert second.geometry is first.geometry and (cache.hits, cache.misses) == (1, 1)
+    # the per-step parts are the step's own (route path, red lights from the step's light states)
+    assert second.route_path is not first.route_path
+    assert second.route_path.project(later.ego.current_pose[None, :2])[0][0] == pytest.approx(5.0)
+    assert len(second.red_light_corners) == len(ScoringMap(later).red_light_corners) > 0
+    green = make_scene(ego_speed_mps=8.0, road=RoadSpec(junction_at_m=30.0))  # same elements, the light is green
+    assert cache.get(green).geometry is first.geometry and len(cache.get(green).red_light_corners) == 0
+    # the same ids with moved geometry (or another config) are another map
+    lanes = scene.map.lanes
+    moved = dataclasses.replace(
+        lanes, centerlines=dataclasses.replace(lanes.centerlines, points_xy=lanes.centerlines.points_xy + [0.0, 0.01])
+    )
+    shifted = dataclasses.replace(scene, map=dataclasses.replace(scene.map, lanes=moved))
+    assert cache.get(shifted).geometry is not first.geometry
+    rebuilt = ScoringMap(shifted)
+    np.testing.assert_array_equal(cache.get(shifted).centerline_points, rebuilt.centerline_points)
+    assert cache.get(scene, dataclasses.replace(MapConfig(), lane_half_width_m=2.0)).geometry is not first.geometry
+    assert len(cache._entries) == 2  # least recently used geometry dropped
+    with pytest.raises(ValueError):
+        first.centerline_points[0, 0, 0] = 1.0  # shared arrays are read-only
+
+
+def test_cached_and_fresh_maps_score_alike():
+    from nuplan_te_planner.scoring import ScoringMapCache
+
+    scene = make_scene(ego_speed_mps=8.0, agents=[AgentSpec(20.0, 0.0, 0.0, 2.0)])
+    cache = ScoringMapCache()
+    cache.get(scene)
+    config = ScorerConfig()
+    state = EgoDynamicState(scene.ego.current_pose, 8.0)
+    rollout = simulate_tracking(np.stack([profile(8.0), profile(8.0, accel=-3.0)]), state, 40)
+    forecasts = constant_velocity_forecasts(scene, 40, DT)
+    cached = CandidateScorer(config).score(rollout, forecasts, cache.get(scene))
+    fresh = CandidateScorer(config).score(rollout, forecasts, ScoringMap(scene))
+    assert cache.hits == 1
+    np.testing.assert_array_equal(cached.total, fresh.total)

@@ -13,17 +13,23 @@ hold 2-26 lanes and 0-11 agents of the 40 and 20 the inputs are padded to.
 from __future__ import annotations
 
 import argparse
+import copy
 import logging
 import statistics
+from dataclasses import replace
 from typing import Dict, List
 
 import torch
 
 from nuplan_te_planner.model import GameFormer
-from nuplan_te_planner.planner import PlannerConfig, TEPlanner
+from nuplan_te_planner.planner import PLAN_STAGES, PlannerConfig, TEPlanner
 from nuplan_te_planner.scenarios import traffic_scene
+from nuplan_te_planner.scenarios.city_grid import city_grid_scene
+from nuplan_te_planner.scene import Scene
+from nuplan_te_planner.scoring import METRIC_GROUPS
 
-STAGES = ("features", "model", "scoring", "total")
+#: The stage columns of the first table (the metric groups go to the second).
+STAGE_COLUMNS = ("features", "model", "forecasts", "map", "candidates", "rollouts", "metrics", "total")
 
 
 def _p90(samples: List[float]) -> float:
@@ -31,19 +37,49 @@ def _p90(samples: List[float]) -> float:
     return ordered[min(len(ordered) - 1, int(round(0.9 * (len(ordered) - 1))))]
 
 
-def bench(agents: int, planner: TEPlanner, warmup: int, runs: int) -> Dict[str, List[float]]:
-    scene = traffic_scene(agents, seed=agents)
+def bench_scenes() -> Dict[str, Scene]:
+    """The benchmark's scenes by row name."""
+    scenes = {f"traffic {n}": traffic_scene(n, seed=n) for n in (10, 20, 40)}
+    dense = city_grid_scene()
+    scenes[f"city grid {len(dense.agents)}/{len(dense.map.lanes)}"] = dense
+    return scenes
+
+
+def bench(scenes: Dict[str, Scene], planner: TEPlanner, warmup: int, runs: int) -> Dict[str, Dict[str, List[float]]]:
+    """Per scene and stage of :data:`PLAN_STAGES`, the milliseconds of ``runs`` steps (scenes round-robin)."""
     for _ in range(warmup):
-        planner.plan(scene)
-    samples: Dict[str, List[float]] = {stage: [] for stage in STAGES}
-    candidates = 0
+        for scene in scenes.values():
+            planner.plan(scene)
+    samples: Dict[str, Dict[str, List[float]]] = {name: {stage: [] for stage in PLAN_STAGES} for name in scenes}
     for _ in range(runs):
-        report = planner.plan(scene).report
-        candidates = len(report.candidate_sources)
-        for stage in STAGES:
-            samples[stage].append(report.timings_ms[stage])
-    samples["candidates"] = [float(candidates)]
+        for name, scene in scenes.items():
+            report = planner.plan(scene).report
+            for stage in PLAN_STAGES:
+                samples[name][stage].append(report.timings_ms.get(stage, 0.0))
+            samples[name]["candidates_count"] = [float(len(report.candidate_sources))]
     return samples
+
+
+def format_tables(samples: Dict[str, Dict[str, List[float]]], device: str) -> str:
+    """The stage table and the metric-group table (medians [ms]; the step's p90 too)."""
+    median = statistics.median
+    lines = [
+        f"{'scene (agents/lanes)':>22} {'device':>6} {'cands':>5} "
+        + " ".join(f"{s:>10}" for s in STAGE_COLUMNS)
+        + f" {'total p90':>10}"
+    ]
+    for name, row in samples.items():
+        cells = " ".join(f"{median(row[s]):10.1f}" for s in STAGE_COLUMNS)
+        lines.append(f"{name:>22} {device:>6} {int(row['candidates_count'][0]):>5} {cells} {_p90(row['total']):10.1f}")
+    groups = [g.split(".", 1)[1] for g in METRIC_GROUPS]
+    lines += ["", f"{'metric groups, ms':>22} " + " ".join(f"{g:>10}" for g in groups)]
+    for name, row in samples.items():
+        lines.append(f"{name:>22} " + " ".join(f"{median(row[g]):10.1f}" for g in METRIC_GROUPS))
+    dense = [n for n in samples if n.startswith("city grid")]
+    if dense and "traffic 20" in samples:
+        ratio = median(samples[dense[0]]["total"]) / median(samples["traffic 20"]["total"])
+        lines.append(f"\n{dense[0]} / traffic 20 step median: {ratio:.2f}")
+    return "\n".join(lines)
 
 
 def bench_trim(planner: TEPlanner, types: List[str], runs: int) -> Dict[bool, List[float]]:
@@ -64,7 +100,6 @@ def bench_trim(planner: TEPlanner, types: List[str], runs: int) -> Dict[bool, Li
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--agents", type=int, nargs="+", default=[10, 20, 40])
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
@@ -83,14 +118,14 @@ def main(argv=None) -> None:
     )
     print(
         f"planner step, gate {config.thresholds}, sources {config.candidate_sources}, "
-        f"forecasts {config.forecast_mode}, torch threads {args.threads}, {args.runs} runs"
+        f"forecasts {config.forecast_mode}, torch threads {args.threads}, {args.runs} rounds\n"
     )
-    header = f"{'agents':>6} {'cands':>5} " + " ".join(f"{s + ' p50':>13} {s + ' p90':>13}" for s in STAGES)
-    print(header)
-    for agents in args.agents:
-        samples = bench(agents, planner, args.warmup, args.runs)
-        cells = " ".join(f"{statistics.median(samples[s]):11.1f}ms {_p90(samples[s]):11.1f}ms" for s in STAGES)
-        print(f"{agents:>6} {int(samples['candidates'][0]):>5} {cells}")
+    scenes = bench_scenes()
+    print(format_tables(bench(scenes, planner, args.warmup, args.runs), "cpu"))
+    if torch.cuda.is_available():  # the same weights on the GPU (the scorer stays on the CPU)
+        on_gpu = TEPlanner(copy.deepcopy(planner.model), config=replace(config, device="cuda"))
+        print(f"\nCUDA ({torch.cuda.get_device_name(0)}):\n")
+        print(format_tables(bench(scenes, on_gpu, args.warmup, args.runs), "cuda"))
     from nuplan_te_planner.scenarios.families import FAMILIES
 
     types = args.types or sorted(FAMILIES)

@@ -56,6 +56,7 @@ def simulation_command(
     scenario_filter: str = "synth14",
     overrides: Sequence[str] = (),
     python: Optional[str] = None,
+    extra_search_path: Sequence[str] = (),
 ) -> List[str]:
     """The argv of one ``run_simulation`` call.
 
@@ -64,6 +65,8 @@ def simulation_command(
         ``NUPLAN_SIMULATION_ALLOW_ANY_BUILDER=1`` in the environment; real nuPlan data uses e.g. ``nuplan`` and
         ``test14-random`` (the filter files of the GameFormer-Planner repository).
     :param overrides: further Hydra overrides, verbatim.
+    :param extra_search_path: more Hydra config sources (e.g. another package's planner configs), after this
+        package's and before nuPlan's.
     """
     if challenge not in CHALLENGES:
         raise ValueError(f"challenge must be one of {CHALLENGES}, got {challenge!r}")
@@ -74,7 +77,7 @@ def simulation_command(
         f"planner={planner}",
         f"scenario_builder={scenario_builder}",
         f"scenario_filter={scenario_filter}",
-        search_path_override(),
+        search_path_override(extra_search_path),
     ]
     if output_dir is not None:
         command.append(f"output_dir={output_dir}")

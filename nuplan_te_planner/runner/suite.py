@@ -42,6 +42,7 @@ class PlannerSpec:
     forecast_mode: str = "most_likely"
     hybrid_horizon_s: Optional[float] = None
     candidate_sources: Optional[Tuple[str, ...]] = None  # None: PlannerConfig's default (all sources)
+    device: str = "cpu"  # the model's torch device (each worker process opens its own CUDA context)
 
     def planner_config(self):
         """The TE planner's :class:`~nuplan_te_planner.planner.PlannerConfig` (validated on construction)."""
@@ -52,6 +53,7 @@ class PlannerSpec:
             thresholds=self.thresholds,
             forecast_mode=self.forecast_mode,
             hybrid_horizon_s=self.hybrid_horizon_s,
+            device=self.device,
             **sources,
         )
 

@@ -121,8 +121,10 @@ def junction(
     lights: bool = False,
     crosswalks: bool = True,
     speed_limit_mps: Optional[float] = None,
+    prefix: str = "",
 ) -> Junction:
-    """One lane each way on four arms; straight, left and right connectors from every arm."""
+    """One lane each way on four arms; straight, left and right connectors from every arm. ``prefix`` starts every
+    id of the junction's elements (several junctions on one map need different prefixes)."""
     c = np.asarray(center, dtype=np.float64)
     w = builder.lane_width_m
     h = w + 8.0  # junction half size: road half width plus a corner margin (turn radii of about 10 and 13 m)
@@ -133,8 +135,8 @@ def junction(
         n_out = _right(u) * (w / 2)
         line_in = c + n_in + np.outer(np.linspace(h + arm_length_m, h, 10), u)
         line_out = c + n_out + np.outer(np.linspace(h, h + arm_length_m, 10), u)
-        incoming[arm] = road(builder, f"in{arm}", line_in, 1, speed_limit_mps=speed_limit_mps)
-        outgoing[arm] = road(builder, f"out{arm}", line_out, 1, speed_limit_mps=speed_limit_mps)
+        incoming[arm] = road(builder, f"{prefix}in{arm}", line_in, 1, speed_limit_mps=speed_limit_mps)
+        outgoing[arm] = road(builder, f"{prefix}out{arm}", line_out, 1, speed_limit_mps=speed_limit_mps)
     connectors, blocks = {}, {}
     for arm in ARMS:
         start = builder.centerline(incoming[arm].lanes[-1][0])[-1]
@@ -149,7 +151,7 @@ def junction(
                 matrix = np.stack([d0, d1], axis=1)
                 a, _ = np.linalg.solve(matrix, end - start)
                 control = start + a * d0
-            block = f"x{arm}{exit_arm}"
+            block = f"{prefix}x{arm}{exit_arm}"
             lane_id = builder.lane(
                 f"{block}_l0",
                 _bezier(start, control, end, builder.spacing_m),

@@ -8,8 +8,9 @@ from nuplan_te_planner.scoring.forecasts import (
     present_agents,
 )
 from nuplan_te_planner.scoring.proposals import ProposalConfig, centerline_proposals
-from nuplan_te_planner.scoring.scene_map import MapConfig, ReferencePath, ScoringMap
+from nuplan_te_planner.scoring.scene_map import MapConfig, MapGeometry, ReferencePath, ScoringMap, ScoringMapCache
 from nuplan_te_planner.scoring.scorer import (
+    METRIC_GROUPS,
     METRICS,
     MULTIPLICATIVE_METRICS,
     WEIGHTED_METRICS,
@@ -21,6 +22,7 @@ from nuplan_te_planner.scoring.scorer import (
 
 __all__ = [
     "FORECAST_MODES",
+    "METRIC_GROUPS",
     "METRICS",
     "MULTIPLICATIVE_METRICS",
     "WEIGHTED_METRICS",
@@ -33,6 +35,8 @@ __all__ = [
     "ReferencePath",
     "ScorerConfig",
     "ScoringMap",
+    "ScoringMapCache",
+    "MapGeometry",
     "centerline_proposals",
     "constant_velocity_forecasts",
     "model_forecasts",

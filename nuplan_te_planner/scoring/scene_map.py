@@ -8,7 +8,9 @@ geometry.
 
 from __future__ import annotations
 
+import hashlib
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import cached_property
 from typing import List, Optional, Tuple
@@ -17,7 +19,7 @@ import numpy as np
 import shapely
 
 from nuplan_te_planner.angles import principal_value
-from nuplan_te_planner.scene import PolylineSet, Scene, TrafficLightStatus
+from nuplan_te_planner.scene import MapContext, PolylineSet, Scene, TrafficLightStatus
 from nuplan_te_planner.scoring.geometry import box_corners
 
 logger = logging.getLogger(__name__)
@@ -107,13 +109,30 @@ class ReferencePath:
         return np.stack([x + beyond * np.cos(heading), y + beyond * np.sin(heading)], -1), heading
 
 
-class ScoringMap:
-    """Lane polygons and trees, the drivable area, connectivity, speed limits, the route path and red lights."""
+def _digest(*arrays: np.ndarray) -> bytes:
+    """A digest of arrays' shapes and bytes (what the map geometry is built from)."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    return h.digest()
 
-    def __init__(self, scene: Scene, config: MapConfig = MapConfig()) -> None:
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False
+    return array
+
+
+class MapGeometry:
+    """The parts of a :class:`ScoringMap` that depend only on the map elements, not on the step: lane and
+    drivable-area polygons (prepared), padded centre lines and their shapely lines, element ends, connectivity and
+    effective speed limits. Built from a :class:`~nuplan_te_planner.scene.MapContext`; its arrays are read-only, so
+    that one instance can serve every step whose map is the same (:class:`ScoringMapCache`)."""
+
+    def __init__(self, map_context: MapContext, config: MapConfig = MapConfig()) -> None:
         self.config = config
-        lanes = scene.map.lanes
-        self.lanes = lanes
+        lanes = map_context.lanes
         self.num_lanes = len(lanes)
         self.warnings: List[str] = []
         buffered = f"centre lines buffered by {config.lane_half_width_m} m"
@@ -131,7 +150,7 @@ class ScoringMap:
                 self.warnings.append(f"scene has no lane polygons: using {buffered}")
         shapely.prepare(self.lane_polygons)  # point-in-lane tests query with them (see lanes_containing)
 
-        drivable = _rings_to_polygons(scene.map.drivable_area)
+        drivable = _rings_to_polygons(map_context.drivable_area)
         flat = shapely.area(drivable) < MIN_POLYGON_AREA_M2
         if flat.any():
             drivable = drivable[~flat]
@@ -144,12 +163,26 @@ class ScoringMap:
             self.warnings.append("scene has no drivable area and no lanes: drivable-area compliance is not checked")
 
         self._pad_centerlines(lanes.centerlines)
-        self.successors = self._successors()
-        self.speed_limit_mps = self._effective_speed_limits()
-        self.route_path = self._route_path(scene)
-        if self.route_path is None:
-            self.warnings.append("no route lane found near the ego: progress is measured along the ego's heading")
-        self.red_light_corners = self._red_light_boxes()
+        self.successors = self._successors(lanes)
+        pairs = [(i, j) for i, succ in enumerate(self.successors) for j in succ]
+        self.successor_pairs = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+        self.speed_limit_mps = self._effective_speed_limits(lanes)
+        for array in (self.lane_polygons, self.drivable_polygons, self.successor_pairs, self.speed_limit_mps):
+            _read_only(array)
+
+    @staticmethod
+    def key(map_context: MapContext, config: MapConfig) -> bytes:
+        """What the geometry is built from: the element ids, their geometry, connectivity, kinds and speed limits,
+        the drivable-area rings and the config (not the per-step route flags and light states)."""
+        lanes = map_context.lanes
+        polygons = lanes.polygons
+        text = repr((lanes.ids, lanes.successor_ids, lanes.roadblock_ids, polygons is None, config)).encode()
+        arrays = [np.frombuffer(text, dtype=np.uint8), lanes.centerlines.points_xy, lanes.centerlines.starts]
+        arrays += [lanes.is_connector, lanes.speed_limit_mps]
+        if polygons is not None:
+            arrays += [polygons.points_xy, polygons.starts]
+        arrays += [map_context.drivable_area.points_xy, map_context.drivable_area.starts]
+        return _digest(*arrays)
 
     def _buffered_centerlines(self, lanes, indices: np.ndarray) -> np.ndarray:
         """Lane polygons for ``indices`` from their centre lines (a point for a one-point line), buffered."""
@@ -161,7 +194,6 @@ class ScoringMap:
         ]
         return shapely.buffer(np.array(lines, dtype=object), self.config.lane_half_width_m, cap_style="flat")
 
-    # ----------------------------------------------------------------------------------------------- lanes
     def _pad_centerlines(self, centerlines: PolylineSet) -> None:
         e = len(centerlines)
         counts = centerlines.lengths if e else np.zeros(0, np.int64)
@@ -173,9 +205,9 @@ class ScoringMap:
             padded[:, :width] = centerlines.points_xy[take]
             if width == 1:
                 padded[:, 1] = padded[:, 0]
-        self.centerline_points = padded
-        self.centerline_counts = np.maximum(counts, 1)
-        self.centerline_lines = (
+        self.centerline_points = _read_only(padded)
+        self.centerline_counts = _read_only(np.maximum(counts, 1))
+        self.centerline_lines = _read_only(
             shapely.linestrings(centerlines.points_xy, indices=centerlines.element_index)
             if e and (counts >= 2).all()
             else np.array([shapely.LineString(padded[i, : max(counts[i], 2)]) for i in range(e)], dtype=object)
@@ -183,36 +215,31 @@ class ScoringMap:
         first_seg = padded[:, 1] - padded[:, 0] if e else np.zeros((0, 2))
         last = padded[np.arange(e), self.centerline_counts - 1] if e else np.zeros((0, 2))
         before_last = padded[np.arange(e), np.maximum(self.centerline_counts - 2, 0)] if e else np.zeros((0, 2))
-        self._start_xy = padded[:, 0] if e else np.zeros((0, 2))
-        self._end_xy = last
-        self._start_heading = np.arctan2(first_seg[:, 1], first_seg[:, 0])
-        self._end_heading = np.arctan2(last[:, 1] - before_last[:, 1], last[:, 0] - before_last[:, 0])
+        self.start_xy = _read_only(padded[:, 0].copy() if e else np.zeros((0, 2)))
+        self.end_xy = _read_only(last)
+        self.start_heading = _read_only(np.arctan2(first_seg[:, 1], first_seg[:, 0]))
+        self.end_heading = _read_only(np.arctan2(last[:, 1] - before_last[:, 1], last[:, 0] - before_last[:, 0]))
 
-    def _successors(self) -> List[np.ndarray]:
+    def _successors(self, lanes) -> List[np.ndarray]:
         e = self.num_lanes
-        if self.lanes.successor_ids is not None:
-            position = {lane_id: i for i, lane_id in enumerate(self.lanes.ids)}
+        if lanes.successor_ids is not None:
+            position = {lane_id: i for i, lane_id in enumerate(lanes.ids)}
             return [
-                np.array([position[s] for s in succ if s in position], dtype=np.int64)
-                for succ in self.lanes.successor_ids
+                _read_only(np.array([position[s] for s in succ if s in position], dtype=np.int64))
+                for succ in lanes.successor_ids
             ]
         if e == 0:
             return []
-        gap = np.linalg.norm(self._end_xy[:, None, :] - self._start_xy[None, :, :], axis=-1)
-        turn = np.abs(principal_value(self._start_heading[None, :] - self._end_heading[:, None]))
+        gap = np.linalg.norm(self.end_xy[:, None, :] - self.start_xy[None, :, :], axis=-1)
+        turn = np.abs(principal_value(self.start_heading[None, :] - self.end_heading[:, None]))
         linked = (gap <= self.config.successor_gap_m) & (turn <= self.config.successor_heading_rad)
         np.fill_diagonal(linked, False)
-        return [np.flatnonzero(row) for row in linked]
+        return [_read_only(np.flatnonzero(row)) for row in linked]
 
-    def successor_pairs(self) -> np.ndarray:
-        """``(K, 2)`` (element, successor) index pairs."""
-        pairs = [(i, j) for i, succ in enumerate(self.successors) for j in succ]
-        return np.array(pairs, dtype=np.int64).reshape(-1, 2)
-
-    def _effective_speed_limits(self) -> np.ndarray:
+    def _effective_speed_limits(self, lanes) -> np.ndarray:
         """nuPlan's rule: a lane's own limit; a lane connector takes the largest limit of its incoming and outgoing
         lanes (its own where it has no neighbours). NaN = unknown (no speed-limit violation is counted there)."""
-        own = self.lanes.speed_limit_mps.copy()
+        own = lanes.speed_limit_mps.copy()
         if self.num_lanes == 0:
             return own
         neighbours: List[List[int]] = [[] for _ in range(self.num_lanes)]
@@ -221,11 +248,69 @@ class ScoringMap:
                 neighbours[i].append(int(j))
                 neighbours[int(j)].append(i)
         out = own.copy()
-        for i in np.flatnonzero(self.lanes.is_connector):
+        for i in np.flatnonzero(lanes.is_connector):
             limits = own[neighbours[i]] if neighbours[i] else own[[i]]
             out[i] = np.nan if np.isnan(limits).any() or len(limits) == 0 else limits.max()
         return out
 
+
+class ScoringMapCache:
+    """The :class:`MapGeometry` of the last ``size`` distinct maps, keyed by :meth:`MapGeometry.key`: consecutive
+    planning steps (0.1 s apart) mostly see the same map elements, and then share one geometry; the per-step parts
+    (route path, red lights) are built for every step. A step with a changed element, id or config builds anew."""
+
+    def __init__(self, size: int = 4) -> None:
+        self.size = int(size)
+        self._entries: OrderedDict[bytes, MapGeometry] = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, scene: Scene, config: MapConfig = MapConfig()) -> ScoringMap:
+        key = MapGeometry.key(scene.map, config)
+        geometry = self._entries.get(key)
+        if geometry is None:
+            self.misses += 1
+            geometry = self._entries[key] = MapGeometry(scene.map, config)
+            while len(self._entries) > self.size:
+                self._entries.popitem(last=False)
+        else:
+            self.hits += 1
+            self._entries.move_to_end(key)
+        return ScoringMap(scene, config, geometry)
+
+
+class ScoringMap:
+    """Lane polygons and trees, the drivable area, connectivity, speed limits, the route path and red lights.
+
+    :param geometry: the map's :class:`MapGeometry` when the caller has it (:class:`ScoringMapCache`); built here
+        otherwise. The route path and the red-light boxes are the step's (the ego's pose, route flags, lights).
+    """
+
+    def __init__(self, scene: Scene, config: MapConfig = MapConfig(), geometry: Optional[MapGeometry] = None) -> None:
+        self.config = config
+        self.lanes = scene.map.lanes
+        self.geometry = geometry if geometry is not None else MapGeometry(scene.map, config)
+        g = self.geometry
+        self.num_lanes = g.num_lanes
+        self.lane_polygons = g.lane_polygons
+        self.drivable_polygons = g.drivable_polygons
+        self.centerline_points = g.centerline_points
+        self.centerline_counts = g.centerline_counts
+        self.centerline_lines = g.centerline_lines
+        self.successors = g.successors
+        self.speed_limit_mps = g.speed_limit_mps
+        self._start_xy, self._start_heading = g.start_xy, g.start_heading
+        self.warnings: List[str] = list(g.warnings)
+        self.route_path = self._route_path(scene)
+        if self.route_path is None:
+            self.warnings.append("no route lane found near the ego: progress is measured along the ego's heading")
+        self.red_light_corners = self._red_light_boxes()
+
+    def successor_pairs(self) -> np.ndarray:
+        """``(K, 2)`` (element, successor) index pairs."""
+        return self.geometry.successor_pairs
+
+    # ----------------------------------------------------------------------------------------------- lanes
     def lanes_containing(self, points_xy: np.ndarray, geometries: Optional[np.ndarray] = None) -> np.ndarray:
         """``(N, E)`` bool: point ``n`` lies in (or on the boundary of) lane polygon ``e``.
 

@@ -48,6 +48,7 @@ from nuplan_te_planner.scene import AgentType
 from nuplan_te_planner.scoring.forecasts import AgentForecasts
 from nuplan_te_planner.scoring.geometry import box_corners, polygons_overlap, relative_angle, segment_as_polygon
 from nuplan_te_planner.scoring.scene_map import ScoringMap
+from nuplan_te_planner.timing import timed
 
 MULTIPLICATIVE_METRICS = (
     "no_ego_at_fault_collisions",
@@ -57,6 +58,11 @@ MULTIPLICATIVE_METRICS = (
 )
 WEIGHTED_METRICS = ("ego_progress", "time_to_collision_within_bound", "speed_limit_compliance", "ego_is_comfortable")
 METRICS = MULTIPLICATIVE_METRICS + WEIGHTED_METRICS
+#: The timed groups of :meth:`CandidateScorer.score`: the ego's lane / connector membership (shared by the others),
+#: collisions (with red-light boxes), drivable area, driving direction and speed limit, TTC, comfort, progress.
+METRIC_GROUPS = tuple(
+    f"metrics.{name}" for name in ("areas", "collisions", "drivable", "lanes", "ttc", "comfort", "progress")
+)
 
 
 @dataclass(frozen=True)
@@ -160,11 +166,14 @@ class CandidateScorer:
         forecasts: AgentForecasts,
         scoring_map: ScoringMap,
         reference_progress_m: Optional[float] = None,
+        timings_ms: Optional[Dict[str, float]] = None,
     ) -> CandidateScores:
         """Score every candidate of ``rollout``.
 
         :param reference_progress_m: progress [m] that ``ego_progress`` is normalised by (nuPlan: the expert's over the
             run); by default the best progress among the candidates that pass the multipliers.
+        :param timings_ms: when given, the wall time [ms] of each metric group is added under the keys of
+            :data:`METRIC_GROUPS`.
         """
         cfg = self.config
         dt = float(rollout.time_s[1] - rollout.time_s[0])
@@ -177,14 +186,21 @@ class CandidateScorer:
         corners = box_corners(center, heading, self.vehicle.length_m, self.vehicle.width_m)  # (C, T+1, 4, 2)
         c = pose.shape[0]
 
-        areas = self._ego_areas(center, corners, heading, scoring_map)
-        collision, fault_time, fault_events = self._collisions(rollout, center, corners, forecasts, areas, dt)
-        red = self._red_lights(corners, scoring_map, dt)
-        drivable = self._drivable(areas, scoring_map)
-        direction, speed_limit = self._lane_metrics(rollout, center, areas, scoring_map, dt)
-        ttc = self._ttc(rollout, center, corners, forecasts, areas, fault_events, dt)
-        comfort = self._comfort(rollout, dt)
-        progress_m = self._progress(center, heading, scoring_map)
+        with timed(timings_ms, "metrics.areas"):
+            areas = self._ego_areas(center, corners, heading, scoring_map)
+        with timed(timings_ms, "metrics.collisions"):
+            collision, fault_time, fault_events = self._collisions(rollout, center, corners, forecasts, areas, dt)
+            red = self._red_lights(corners, scoring_map, dt)
+        with timed(timings_ms, "metrics.drivable"):
+            drivable = self._drivable(areas, scoring_map)
+        with timed(timings_ms, "metrics.lanes"):
+            direction, speed_limit = self._lane_metrics(rollout, center, areas, scoring_map, dt)
+        with timed(timings_ms, "metrics.ttc"):
+            ttc = self._ttc(rollout, center, corners, forecasts, areas, fault_events, dt)
+        with timed(timings_ms, "metrics.comfort"):
+            comfort = self._comfort(rollout, dt)
+        with timed(timings_ms, "metrics.progress"):
+            progress_m = self._progress(center, heading, scoring_map)
 
         collision_total = collision * np.where(np.isfinite(red), 0.0, 1.0)
         safe = (collision_total >= 1.0) & (drivable >= 1.0) & (direction >= 1.0)

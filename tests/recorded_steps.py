@@ -1,0 +1,76 @@
+"""A recorded run of planner steps on Synth14: what the speed work must leave unchanged.
+
+``python tests/recorded_steps.py`` records, with the shipped checkpoint and two planner settings (the Synth14 preset
+and the default config), one planner instance per setting stepping through consecutive log steps of every Synth14
+type (seed 0), each step's decision, chosen candidate, candidate totals and returned trajectory (every 5th pose),
+into ``tests/data/recorded_steps.json``. ``tests/test_recorded_steps.py`` replays the same steps and compares.
+The file was recorded with the planner as it was before the step's speed work (caching of the map geometry, the
+per-stage timings), so the test holds that work to the old outputs.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Dict, List
+
+import numpy as np
+
+RECORD = Path(__file__).parent / "data" / "recorded_steps.json"
+LOG_STEPS = (40, 41, 42)
+POSE_STRIDE = 5
+SEED = 0
+
+
+def settings() -> Dict[str, Dict[str, object]]:
+    from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_THRESHOLDS
+
+    return {
+        "synth14_preset": {"thresholds": SHIPPED_CHECKPOINT_THRESHOLDS, "forecast_mode": "hedged"},
+        "default": {},
+    }
+
+
+def record_steps(setting: Dict[str, object]) -> List[Dict[str, object]]:
+    """One planner (shipped checkpoint) through ``LOG_STEPS`` of every type, in order: the cache sees repeats."""
+    import torch
+
+    from nuplan_te_planner.planner import PlannerConfig, TEPlanner
+    from nuplan_te_planner.scenarios.families import FAMILIES, generate
+
+    torch.set_num_threads(1)
+    planner = TEPlanner(config=PlannerConfig(**setting))
+    rows = []
+    for name in sorted(FAMILIES):
+        scenario = generate(name, SEED)
+        for step in LOG_STEPS:
+            result = planner.plan(scenario.scene(step))
+            report = result.report
+            rows.append(
+                {
+                    "type": name,
+                    "step": step,
+                    "decision": report.decision,
+                    "chosen": report.chosen,
+                    "totals": [] if report.scores is None else [float(v) for v in report.scores.total],
+                    "pose": result.trajectory.pose[::POSE_STRIDE].tolist(),
+                }
+            )
+    return rows
+
+
+def main() -> None:
+    import logging
+
+    logging.getLogger("nuplan_te_planner").setLevel(logging.ERROR)
+    record = {name: record_steps(setting) for name, setting in settings().items()}
+    RECORD.parent.mkdir(exist_ok=True)
+    RECORD.write_text(json.dumps(record, indent=None, separators=(",", ":")) + "\n")
+    print(f"wrote {RECORD}: {sum(len(v) for v in record.values())} steps")
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    np.set_printoptions(precision=17)
+    main()

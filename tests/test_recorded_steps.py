@@ -1,0 +1,35 @@
+"""The planner's outputs on a recorded run of Synth14 steps are those recorded before the step's speed work."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from recorded_steps import POSE_STRIDE, RECORD, record_steps, settings
+
+#: Poses [m, rad] may differ by float rounding of another BLAS build; decisions and choices must not differ at all.
+POSE_TOLERANCE = 1e-6
+TOTAL_TOLERANCE = 1e-9
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    return json.loads(RECORD.read_text())
+
+
+@pytest.mark.parametrize("setting", sorted(settings()))
+def test_replayed_steps_choose_and_return_what_was_recorded(recorded, setting):
+    expected = recorded[setting]
+    replayed = record_steps(settings()[setting])
+    assert [(r["type"], r["step"]) for r in replayed] == [(r["type"], r["step"]) for r in expected]
+    scored = 0
+    for got, want in zip(replayed, expected):
+        where = f"{setting} {got['type']} step {got['step']}"
+        assert got["decision"] == want["decision"], where
+        assert got["chosen"] == want["chosen"], where
+        np.testing.assert_allclose(got["totals"], want["totals"], rtol=0, atol=TOTAL_TOLERANCE, err_msg=where)
+        np.testing.assert_allclose(got["pose"], want["pose"], rtol=0, atol=POSE_TOLERANCE, err_msg=where)
+        scored += got["decision"] == "scored"
+    assert scored >= len(expected) // 2  # the record holds scored steps, not only stops
+    assert len(replayed[0]["pose"]) == 81 // POSE_STRIDE + 1
