@@ -355,3 +355,32 @@ def test_mutated_observations_and_map_layers_never_crash_a_step(light_scenario, 
             assert "repeat an earlier track token" in caplog.text
         if mutation == "no_lanes":
             assert "no route lane" in said or "no drivable area" in said
+
+
+def test_the_proximity_index_returns_what_nuplans_map_query_returns(light_scenario):
+    """Same objects, same order, for points on and off the map and every layer the scene builder asks for."""
+    from nuplan.common.actor_state.state_representation import Point2D
+
+    from nuplan_te_planner.devkit.scene_builder import ProximityIndex
+
+    map_api = light_scenario.map_api
+    index = ProximityIndex(map_api)
+    layers = [
+        SemanticMapLayer.LANE,
+        SemanticMapLayer.LANE_CONNECTOR,
+        SemanticMapLayer.CROSSWALK,
+        SemanticMapLayer.ROADBLOCK,
+        SemanticMapLayer.ROADBLOCK_CONNECTOR,
+        SemanticMapLayer.CARPARK_AREA,
+        SemanticMapLayer.STOP_LINE,
+    ]
+    ego = light_scenario.initial_ego_state.rear_axle
+    compared = 0
+    for dx, dy, radius in ((0, 0, 60.0), (0, 0, 110.0), (35.0, -20.0, 60.0), (0, 0, 5.0), (5000.0, 0, 60.0)):
+        point = Point2D(ego.x + dx, ego.y + dy)
+        theirs = map_api.get_proximal_map_objects(point, radius, layers)
+        ours = index.query(point, radius, layers)
+        for layer in layers:
+            assert [o.id for o in ours[layer]] == [o.id for o in theirs[layer]], (layer, dx, dy, radius)
+            compared += len(theirs[layer])
+    assert compared > 50  # the comparison saw real objects, not only empty patches

@@ -286,19 +286,24 @@ def simulate_tracking(
     out = np.empty((7, c, steps + 1))
     out[:, :, 0] = np.stack([x, y, heading, speed, accel, steer, yaw_rate])
     yaw_accel = np.zeros((c, steps + 1))
-    rows = np.arange(c)
     window = np.arange(horizon)
     accel_gain = dt / (dt + bicycle.accel_time_constant_s)
     steer_gain = dt / (dt + bicycle.steering_angle_time_constant_s)
+    # Everything the loop reads from the reference, gathered once for all steps (the same values, fewer calls).
+    ref_index = np.minimum(np.arange(steps), reference.shape[1] - 1)
+    ref_x, ref_y, ref_heading = (np.ascontiguousarray(reference[:, ref_index, j].T) for j in range(3))  # (H, C)
+    ref_sin, ref_cos = np.sin(ref_heading), np.cos(ref_heading)
+    reference_speeds = np.ascontiguousarray(velocity_profile[:, np.minimum(np.arange(steps) + horizon, last)].T)
+    windows = np.minimum(np.arange(steps)[:, None] + window[None, :], last)  # (H, N)
+    curvature_windows = np.ascontiguousarray(np.transpose(curvature_profile[:, windows], (1, 0, 2)))  # (H, C, N)
+    b_long = horizon * dt
     for i in range(steps):
-        ref = reference[:, min(i, reference.shape[1] - 1)]
-        dx, dy = x - ref[:, 0], y - ref[:, 1]
-        lateral_error = -dx * np.sin(ref[:, 2]) + dy * np.cos(ref[:, 2])
-        heading_error = principal_value(heading - ref[:, 2])
-        reference_speed = velocity_profile[:, min(i + horizon, last)]
-        curvature_window = curvature_profile[rows[:, None], np.minimum(i + window, last)[None, :]]
+        dx, dy = x - ref_x[i], y - ref_y[i]
+        lateral_error = -dx * ref_sin[i] + dy * ref_cos[i]
+        heading_error = principal_value(heading - ref_heading[i])
+        reference_speed = reference_speeds[i]
+        curvature_window = curvature_windows[i]
 
-        b_long = horizon * dt
         accel_cmd = -(b_long * lqr.q_longitudinal * (speed - reference_speed)) / (
             b_long * b_long * lqr.q_longitudinal + lqr.r_longitudinal
         )

@@ -11,7 +11,10 @@ What it reads, as GameFormer-Planner's ``observation_adapter`` does:
 * **Map**: ``get_proximal_map_objects`` within ``query_radius_m`` (a square patch, as the devkit's vector-map
   builders query) for lanes, lane connectors and crosswalks; within ``drivable_radius_m`` for roadblocks, roadblock
   connectors and car parks (the drivable area the scorer checks) and stop lines. Lane geometry is cached per map
-  object id, so a step only pays for the spatial query.
+  object id, so a step only pays for the spatial query. On nuPlan's own ``NuPlanMap`` that query runs on an STRtree
+  of each layer's geometries, built once per map (:class:`ProximityIndex`): the same objects in the same order as
+  ``get_proximal_map_objects``, without the two copies of the layer's GeoDataFrame that it makes per layer and call
+  (most of a step's map time). Any other map API (a wrapper, a test double) is queried through its own method.
 * **Route**: ``on_route`` marks lanes whose roadblock is one of the route's roadblock (connector) ids (the planner
   repairs the route at its first step, :meth:`SceneBuilder.set_route`); traffic light states come from
   ``traffic_light_data`` by lane connector id.
@@ -23,6 +26,7 @@ import logging
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+import shapely
 
 from nuplan_te_planner.devkit import require_devkit
 
@@ -31,8 +35,9 @@ require_devkit()
 from nuplan.common.actor_state.ego_state import EgoState  # noqa: E402
 from nuplan.common.actor_state.state_representation import Point2D  # noqa: E402
 from nuplan.common.actor_state.tracked_objects_types import TrackedObjectType  # noqa: E402
-from nuplan.common.maps.abstract_map import AbstractMap  # noqa: E402
+from nuplan.common.maps.abstract_map import AbstractMap, MapObject  # noqa: E402
 from nuplan.common.maps.maps_datatypes import SemanticMapLayer, TrafficLightStatusData  # noqa: E402
+from nuplan.common.maps.nuplan_map.nuplan_map import NuPlanMap  # noqa: E402
 from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
 from nuplan.planning.simulation.observation.observation_type import DetectionsTracks  # noqa: E402
 
@@ -87,6 +92,36 @@ class _LaneRecord:
         self.is_connector = is_connector
 
 
+class ProximityIndex:
+    """``NuPlanMap.get_proximal_map_objects`` on STRtrees: per layer, the geometries and ``fid`` column of the map's
+    vector layer are read once; a query returns the map objects whose geometry intersects the square patch of half
+    side ``radius`` around ``point``, in the layer's row order, through ``map_api.get_map_object`` (nuPlan's own
+    object cache), exactly what ``get_proximal_map_objects`` returns (``tests/test_devkit_adapter.py`` compares)."""
+
+    def __init__(self, map_api: NuPlanMap) -> None:
+        self.map_api = map_api
+        self._layers: Dict[SemanticMapLayer, Tuple[shapely.STRtree, np.ndarray]] = {}
+
+    def _layer(self, layer: SemanticMapLayer) -> Tuple[shapely.STRtree, np.ndarray]:
+        entry = self._layers.get(layer)
+        if entry is None:
+            frame = self.map_api._get_vector_map_layer(layer)  # the devkit's cached GeoDataFrame of the layer
+            geometries = np.asarray(frame["geometry"].values, dtype=object)
+            entry = self._layers[layer] = (shapely.STRtree(geometries), frame["fid"].to_numpy())
+        return entry
+
+    def query(
+        self, point: Point2D, radius: float, layers: Sequence[SemanticMapLayer]
+    ) -> Dict[SemanticMapLayer, List[MapObject]]:
+        patch = shapely.box(point.x - radius, point.y - radius, point.x + radius, point.y + radius)
+        found: Dict[SemanticMapLayer, List[MapObject]] = {}
+        for layer in layers:
+            tree, fids = self._layer(layer)
+            rows = np.sort(tree.query(patch, predicate="intersects"))
+            found[layer] = [self.map_api.get_map_object(fid, layer) for fid in fids[rows]]
+        return found
+
+
 class SceneBuilder:
     """Builds the :class:`Scene` of each planning step from nuPlan's inputs; one per simulation (it caches the map).
 
@@ -115,6 +150,17 @@ class SceneBuilder:
         self.dt_s = float(dt_s)
         self._lanes: Dict[str, _LaneRecord] = {}
         self._rings: Dict[Tuple[int, str], np.ndarray] = {}
+        self._index: Optional[ProximityIndex] = None
+
+    def proximal_map_objects(
+        self, point: Point2D, radius: float, layers: Sequence[SemanticMapLayer]
+    ) -> Dict[SemanticMapLayer, List[MapObject]]:
+        """``get_proximal_map_objects`` of the current ``map_api`` (:class:`ProximityIndex` for a ``NuPlanMap``)."""
+        if not isinstance(self.map_api, NuPlanMap):
+            return self.map_api.get_proximal_map_objects(point, radius, list(layers))
+        if self._index is None or self._index.map_api is not self.map_api:
+            self._index = ProximityIndex(self.map_api)
+        return self._index.query(point, radius, layers)
 
     def set_route(self, route_roadblock_ids: Sequence[str]) -> None:
         """Replace the route (e.g. by its repair, :mod:`nuplan_te_planner.route`); later scenes use it."""
@@ -212,12 +258,8 @@ class SceneBuilder:
     ) -> MapContext:
         """Lanes, crosswalks, drivable area and stop lines around ``center_xy`` (global frame)."""
         point = Point2D(float(center_xy[0]), float(center_xy[1]))
-        near = self.map_api.get_proximal_map_objects(
-            point, self.query_radius_m, [*_LANE_LAYERS, SemanticMapLayer.CROSSWALK]
-        )
-        wide = self.map_api.get_proximal_map_objects(
-            point, self.drivable_radius_m, [*_DRIVABLE_LAYERS, SemanticMapLayer.STOP_LINE]
-        )
+        near = self.proximal_map_objects(point, self.query_radius_m, [*_LANE_LAYERS, SemanticMapLayer.CROSSWALK])
+        wide = self.proximal_map_objects(point, self.drivable_radius_m, [*_DRIVABLE_LAYERS, SemanticMapLayer.STOP_LINE])
         records = [
             self._lane(obj, layer == SemanticMapLayer.LANE_CONNECTOR)
             for layer in _LANE_LAYERS
