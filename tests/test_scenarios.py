@@ -84,3 +84,27 @@ def test_replayed_expert_scores_above_0_9_non_reactive(name):
 def test_unknown_family_is_a_clear_error():
     with pytest.raises(KeyError, match="unknown scenario type"):
         generate("flying_car", 0)
+
+
+def test_the_city_grid_is_as_dense_as_recorded_urban_traffic():
+    from nuplan_te_planner.scenarios.city_grid import city_grid_scene
+    from nuplan_te_planner.scene import AgentType
+    from nuplan_te_planner.scoring.geometry import box_corners, polygons_overlap
+
+    scene = city_grid_scene()
+    ego = scene.ego.current_pose
+    lanes = scene.map.lanes
+    near = lanes.centerlines.min_distance_to(ego[:2]) <= 60.0
+    assert 50 <= near.sum() <= 75 and lanes.is_connector[near].sum() >= 24  # connectors of several junctions
+    assert len(scene.agents) == 45
+    kinds = set(scene.agents.agent_type.tolist())
+    assert kinds == {int(k) for k in AgentType}
+    now = scene.agents.pose[-1]
+    assert (np.linalg.norm(now[:, :2] - ego[:2], axis=1) <= 80.0).all()
+    assert len(scene.map.crosswalks) >= 4 and len(scene.map.drivable_area) >= 100
+    connectors_on_route = [r for r in scene.route_roadblock_ids if "_x" in r]
+    assert len(connectors_on_route) == 2  # the route crosses two junctions
+    # nobody stands on the ego
+    ego_box = box_corners(ego[None, :2], ego[None, 2], 5.2, 2.3)
+    boxes = box_corners(now[:, :2], now[:, 2], scene.agents.size[-1][:, 0], scene.agents.size[-1][:, 1])
+    assert not polygons_overlap(np.repeat(ego_box, len(boxes), 0), boxes).any()
