@@ -168,7 +168,13 @@ def _train(args: argparse.Namespace) -> int:
 
     import torch
 
-    from nuplan_te_planner.training import SampleFiles, TrainConfig, train
+    from nuplan_te_planner.training import (
+        SampleFiles,
+        TrainConfig,
+        missing_scenario_types,
+        scenario_type_counts,
+        train,
+    )
     from nuplan_te_planner.training.trainer import RESUMABLE_CHANGES, STATE_FILE
 
     # settings a resumed run may change; elsewhere None means "the default"
@@ -212,13 +218,26 @@ def _train(args: argparse.Namespace) -> int:
         out, train_dir, valid_dir, init = args.out, args.train, args.valid, args.init
     train_set = SampleFiles.from_directory(train_dir, neighbors=config.neighbors)
     valid_set = SampleFiles.from_directory(valid_dir, neighbors=config.neighbors) if valid_dir else None
-    if not args.resume and int(os.environ.get("RANK", "0")) == 0:
+    types = {"train_types": scenario_type_counts(train_set.paths)}
+    if valid_set is not None:
+        types["valid_types"] = scenario_type_counts(valid_set.paths)
+    unseen = missing_scenario_types(train_set.paths, valid_set.paths) if valid_set is not None else []
+    lead = int(os.environ.get("RANK", "0")) == 0
+    if unseen and lead:
+        print(
+            f"warning: the validation samples hold {len(unseen)} scenario types that no training sample has: "
+            f"{', '.join(unseen)} (an export that stopped half-way? `te-planner dataset` resumes it); the run goes "
+            "on, validated on situations it never trains on",
+            file=sys.stderr,
+        )
+    if not args.resume and lead:
         os.makedirs(out, exist_ok=True)
         with open(os.path.join(out, "run.json"), "w") as f:
             paths = {k: os.path.abspath(v) if v else None for k, v in (("train", train_dir), ("valid", valid_dir))}
-            json.dump({**paths, "init": init, "config": asdict(config)}, f, indent=1)
+            json.dump({**paths, "init": init, "config": asdict(config), **types}, f, indent=1)
     if not args.quiet:
         print(f"{len(train_set)} training samples, {len(valid_set) if valid_set else 0} validation samples")
+        print("training samples per scenario type: " + ", ".join(f"{k} {v}" for k, v in types["train_types"].items()))
     result = train(
         train_set,
         valid_set,
@@ -278,6 +297,17 @@ def _calibrate(args: argparse.Namespace) -> int:
         m = evaluate(model, samples)
         print_row(name, m, f"{m['agent_decodes']:.2f}")
     print_row("constant velocity (one mode)", constant_velocity_metrics(samples), "")
+    if args.by_type:
+        model.set_thresholds(None)
+        print("\n| scenario type | frames | planner ADE m (CV) | predictor ADE m (CV) | miss rate (CV) |")
+        print("| --- | ---: | ---: | ---: | ---: |")
+        for kind, group in samples.by_scenario_type().items():
+            m, cv = evaluate(model, group), constant_velocity_metrics(group)
+            print(
+                f"| {kind} | {len(group)} | {m['planner_ade']:.3f} ({cv['planner_ade']:.3f}) "
+                f"| {m['predictor_ade']:.3f} ({cv['predictor_ade']:.3f}) "
+                f"| {m['predictor_miss_rate']:.3f} ({cv['predictor_miss_rate']:.3f}) |"
+            )
     return 0
 
 
@@ -385,6 +415,9 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--freeze-ego", action="store_true")
     cal.add_argument("--normalization", default="step", choices=["step", "displacement", "final"])
     cal.add_argument("--compare", default=None, help="thresholds to list too, e.g. 30,28")
+    cal.add_argument(
+        "--by-type", action="store_true", help="also a table per Synth14 scenario type: gate off vs constant velocity"
+    )
     cal.set_defaults(func=_calibrate)
     tr = sub.add_parser("train", help="train GameFormer by imitation (GameFormer-Planner's recipe by default)")
     tr.add_argument("--train", default=None, help="a directory of sample .npz files (read as they are needed)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 
@@ -255,10 +256,51 @@ def test_cli_dataset_and_train(tmp_path, capsys):
     assert main(["dataset", "--out", data, "--types", "changing_lane", "--seeds", "1000", "1", "--stride", "80"]) == 0
     assert "3 samples written" in capsys.readouterr().out
     assert sorted(os.listdir(data))[0].startswith("changing_lane_1000_")
-    args = ["train", "--train", data, "--out", run, "--epochs", "1", "--batch-size", "2", "--quiet"]
+    valid = str(tmp_path / "valid")  # a type the training samples lack, and one they have
+    assert (
+        main(
+            [
+                "dataset",
+                "--out",
+                valid,
+                "--types",
+                "changing_lane",
+                "stopping_with_lead",
+                "--seeds",
+                "900",
+                "1",
+                "--stride",
+                "120",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    capsys.readouterr()
+    args = ["train", "--train", data, "--valid", valid, "--out", run, "--epochs", "1", "--batch-size", "2", "--quiet"]
     assert main(args) == 0
-    assert os.path.isfile(os.path.join(run, "best.pth")) and "best epoch 1" in capsys.readouterr().out
+    out = capsys.readouterr()
+    assert os.path.isfile(os.path.join(run, "best.pth")) and "best epoch 1" in out.out
+    assert "1 scenario types that no training sample has: stopping_with_lead" in out.err
+    with open(os.path.join(run, "run.json")) as f:
+        run_file = json.load(f)
+    assert run_file["train_types"] == {"changing_lane": 3}
+    assert run_file["valid_types"] == {"changing_lane": 2, "stopping_with_lead": 2}
     assert main(["train", "--train", str(tmp_path / "nothing"), "--out", run]) == 2
+
+
+def test_scenario_types_come_from_synth14_file_names():
+    from nuplan_te_planner.training import missing_scenario_types, scenario_type_counts, scenario_type_of
+
+    assert scenario_type_of("/data/starting_left_turn_1000_0020.npz") == "starting_left_turn"
+    assert scenario_type_of("changing_lane_7_0100.npz") == "changing_lane"
+    assert scenario_type_of("2021.05.12.22.00.38_veh-35_01008_01518_a1b2c3_0040.npz") is None  # a nuPlan sample
+    assert scenario_type_of("no_such_type_1000_0020.npz") is None and scenario_type_of("changing_lane_1000") is None
+    train = ["changing_lane_1_0020.npz", "changing_lane_2_0020.npz", "log_token_0020.npz"]
+    assert scenario_type_counts(train) == {"changing_lane": 2, "other": 1}
+    valid = ["stopping_with_lead_9_0020.npz", "changing_lane_9_0020.npz", "other_log_0020.npz"]
+    assert missing_scenario_types(train, valid) == ["stopping_with_lead"]
+    assert missing_scenario_types(valid, train) == []
 
 
 def test_inputs_of_a_sample_are_the_planner_features():
@@ -320,6 +362,9 @@ def test_cli_calibrate(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "thresholds [" in out and "| calibrated |" in out and "| 30,28 |" in out
     assert "| constant velocity (one mode) |" in out and "level 2 median" in out
+    assert main([*args, "--by-type"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| stopping_with_lead |")]
+    assert len(rows) == 1 and rows[0].split("|")[2].strip() == "2"  # one row per type, with its frames
 
 
 def test_the_constant_velocity_baseline_by_hand():

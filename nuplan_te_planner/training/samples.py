@@ -234,6 +234,38 @@ def sample_paths(directory: str) -> List[str]:
     return paths
 
 
+#: Bucket of :func:`scenario_type_counts` for sample files not named after a Synth14 scenario type.
+OTHER_TYPE = "other"
+
+
+def scenario_type_of(path: str) -> Optional[str]:
+    """The Synth14 scenario type of a sample file named ``<type>_<seed>_<step>.npz`` (what ``te-planner dataset``
+    writes), or None for any other name (nuPlan samples are named by log and scenario token)."""
+    from nuplan_te_planner.scenarios.families import FAMILIES
+
+    name = os.path.basename(os.fspath(path))
+    parts = name[: -len(".npz")].rsplit("_", 2) if name.endswith(".npz") else []
+    if len(parts) == 3 and parts[1].isdigit() and parts[2].isdigit() and parts[0] in FAMILIES:
+        return parts[0]
+    return None
+
+
+def scenario_type_counts(paths: Iterable[str]) -> Dict[str, int]:
+    """Sample files per Synth14 scenario type, sorted by type; other names count under :data:`OTHER_TYPE`."""
+    counts: Dict[str, int] = {}
+    for path in paths:
+        kind = scenario_type_of(path) or OTHER_TYPE
+        counts[kind] = counts.get(kind, 0) + 1
+    return dict(sorted(counts.items()))
+
+
+def missing_scenario_types(train_paths: Iterable[str], valid_paths: Iterable[str]) -> List[str]:
+    """The Synth14 scenario types that ``valid_paths`` holds and ``train_paths`` does not (sorted): a model trained
+    on such a split is validated on situations it never saw (e.g. after an export that stopped half-way)."""
+    seen = set(scenario_type_counts(train_paths))
+    return [t for t in scenario_type_counts(valid_paths) if t != OTHER_TYPE and t not in seen]
+
+
 def read_sample(path: str, neighbors: Optional[int] = None) -> Dict[str, np.ndarray]:
     """One sample file -> float32 arrays keyed by :data:`INPUT_NAMES` and the two target names.
 
@@ -272,6 +304,14 @@ class SampleFiles(torch.utils.data.Dataset):
     @property
     def names(self) -> List[str]:
         return [os.path.splitext(os.path.basename(str(p)))[0] for p in self.paths]
+
+    def by_scenario_type(self) -> Dict[str, SampleFiles]:
+        """The files split by Synth14 scenario type (the keys of :func:`scenario_type_counts`), one
+        :class:`SampleFiles` each."""
+        groups: Dict[str, List[str]] = {}
+        for path in self.paths:
+            groups.setdefault(scenario_type_of(str(path)) or OTHER_TYPE, []).append(str(path))
+        return {kind: SampleFiles(groups[kind], self.neighbors) for kind in sorted(groups)}
 
     def __len__(self) -> int:
         return len(self.paths)
