@@ -83,8 +83,9 @@ def test_the_cli_names_the_shipped_checkpoints_gate_as_the_synth14_preset_does()
     from nuplan_te_planner.cli import build_parser
 
     parser = build_parser()
-    assert parser.parse_args(["simulate", "--thresholds", "synth14"]).thresholds == PRESET_THRESHOLDS[
-        "te_gameformer_synth14"
-    ]
+    assert (
+        parser.parse_args(["simulate", "--thresholds", "synth14"]).thresholds
+        == PRESET_THRESHOLDS["te_gameformer_synth14"]
+    )
     assert parser.parse_args(["simulate", "--thresholds", "30,25"]).thresholds == (30.0, 25.0)
     assert parser.parse_args(["simulate", "--thresholds", "none"]).thresholds is None
