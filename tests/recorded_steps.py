@@ -5,7 +5,8 @@ and the default config), one planner instance per setting stepping through conse
 type (seed 0), each step's decision, chosen candidate, candidate totals and returned trajectory (every 5th pose),
 into ``tests/data/recorded_steps.json``. ``tests/test_recorded_steps.py`` replays the same steps and compares.
 The file was recorded with the planner as it was before the step's speed work (caching of the map geometry, the
-per-stage timings), so the test holds that work to the old outputs.
+per-stage timings), so the test holds that work to the old outputs. It names the checkpoint's sha256: shipping
+another checkpoint changes the outputs, and the record is then made again (with the code unchanged) for it.
 """
 
 from __future__ import annotations
@@ -30,6 +31,13 @@ def settings() -> Dict[str, Dict[str, object]]:
         "synth14_preset": {"thresholds": SHIPPED_CHECKPOINT_THRESHOLDS, "forecast_mode": "hedged"},
         "default": {},
     }
+
+
+def shipped_sha256() -> str:
+    """The sha256 of the shipped checkpoint the steps are recorded with (a new checkpoint needs a new record)."""
+    from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT, file_sha256
+
+    return file_sha256(SHIPPED_CHECKPOINT)
 
 
 def record_steps(setting: Dict[str, object]) -> List[Dict[str, object]]:
@@ -64,10 +72,11 @@ def main() -> None:
     import logging
 
     logging.getLogger("nuplan_te_planner").setLevel(logging.ERROR)
-    record = {name: record_steps(setting) for name, setting in settings().items()}
+    record: Dict[str, object] = {"checkpoint_sha256": shipped_sha256()}
+    record.update({name: record_steps(setting) for name, setting in settings().items()})
     RECORD.parent.mkdir(exist_ok=True)
     RECORD.write_text(json.dumps(record, indent=None, separators=(",", ":")) + "\n")
-    print(f"wrote {RECORD}: {sum(len(v) for v in record.values())} steps")
+    print(f"wrote {RECORD}: {sum(len(v) for v in record.values() if isinstance(v, list))} steps")
 
 
 if __name__ == "__main__":

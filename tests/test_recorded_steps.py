@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from recorded_steps import POSE_STRIDE, RECORD, record_steps, settings
+from recorded_steps import POSE_STRIDE, RECORD, record_steps, settings, shipped_sha256
 
 #: Poses [m, rad] may differ by float rounding of another BLAS build; decisions and choices must not differ at all.
 POSE_TOLERANCE = 1e-6
@@ -20,6 +20,10 @@ def recorded():
 
 @pytest.mark.parametrize("setting", sorted(settings()))
 def test_replayed_steps_choose_and_return_what_was_recorded(recorded, setting):
+    assert recorded["checkpoint_sha256"] == shipped_sha256(), (
+        "the record belongs to another checkpoint than the shipped one: record it again for the new checkpoint "
+        "with the code unchanged (python tests/recorded_steps.py), then make the speed change"
+    )
     expected = recorded[setting]
     replayed = record_steps(settings()[setting])
     assert [(r["type"], r["step"]) for r in replayed] == [(r["type"], r["step"]) for r in expected]
