@@ -235,7 +235,7 @@ def _train(args: argparse.Namespace) -> int:
         with open(os.path.join(out, "run.json"), "w") as f:
             paths = {k: os.path.abspath(v) if v else None for k, v in (("train", train_dir), ("valid", valid_dir))}
             json.dump({**paths, "init": init, "config": asdict(config), **types}, f, indent=1)
-    if not args.quiet:
+    if not args.quiet and lead:
         print(f"{len(train_set)} training samples, {len(valid_set) if valid_set else 0} validation samples")
         print("training samples per scenario type: " + ", ".join(f"{k} {v}" for k, v in types["train_types"].items()))
     result = train(
