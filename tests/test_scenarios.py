@@ -14,6 +14,7 @@ from nuplan_te_planner.runner.metrics import evaluate
 from nuplan_te_planner.runner.planners import ExpertReplay
 from nuplan_te_planner.runner.simulation import run
 from nuplan_te_planner.scenarios.families import FAMILIES, generate
+from nuplan_te_planner.scenarios.scenario import LOG_STATES
 from nuplan_te_planner.scoring.geometry import box_corners, polygons_overlap
 
 SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared"
@@ -31,6 +32,8 @@ def test_one_family_per_test14_type():
 @pytest.mark.parametrize("seed", [0, 3, 7, 11])
 def test_scenarios_are_valid(name, seed):
     scenario = generate(name, seed)
+    # what the sample export relies on to skip a scenario whose files exist without generating it
+    assert scenario.token == f"{name}_{seed}" and len(scenario.time_s) == LOG_STATES
     lanes = scenario.map.lanes
     ids = set(lanes.ids)
     # lanes connected: successors exist and start where their predecessor ends

@@ -253,9 +253,16 @@ def test_training_from_a_checkpoint_continues(tiny_set, tmp_path):
 
 def test_cli_dataset_and_train(tmp_path, capsys):
     data, run = str(tmp_path / "data"), str(tmp_path / "run")
-    assert main(["dataset", "--out", data, "--types", "changing_lane", "--seeds", "1000", "1", "--stride", "80"]) == 0
+    export = ["dataset", "--out", data, "--types", "changing_lane", "--seeds", "1000", "1", "--stride", "80"]
+    assert main(export) == 0
     assert "3 samples written" in capsys.readouterr().out
     assert sorted(os.listdir(data))[0].startswith("changing_lane_1000_")
+    import nuplan_te_planner.scenarios.families as families
+
+    with pytest.MonkeyPatch.context() as patch:  # all files there: the export checks them, generates nothing
+        patch.setattr(families, "generate", lambda *a: pytest.fail("a scenario with all its files was generated"))
+        assert main(export) == 0
+    assert "0 samples written, 3 already there" in capsys.readouterr().out
     valid = str(tmp_path / "valid")  # a type the training samples lack, and one they have
     assert (
         main(

@@ -161,8 +161,14 @@ class ExportCount:
 
 def _export_scenario(task: Tuple[str, int, int, str]) -> ExportCount:
     from nuplan_te_planner.scenarios.families import generate
+    from nuplan_te_planner.scenarios.scenario import LOG_STATES
 
     name, seed, stride, directory = task
+    # Every Synth14 log has LOG_STATES states and the token "<type>_<seed>": when all of its sample files are there,
+    # the scenario is not generated again (a resumed export skips what it wrote at file-check speed).
+    expected = range(20, LOG_STATES - TARGET_STEPS, stride)
+    if all(os.path.isfile(os.path.join(directory, f"{name}_{seed}_{s:04d}.npz")) for s in expected):
+        return ExportCount(0, len(expected))
     scenario = generate(name, seed)
     steps = synth14_sample_steps(scenario, stride)
     missing = [s for s in steps if not os.path.isfile(os.path.join(directory, f"{scenario.token}_{s:04d}.npz"))]
