@@ -148,7 +148,11 @@ def synth14_samples(
 
 def synth14_sample_steps(scenario: Scenario, stride: int = 5) -> List[int]:
     """Every ``stride``-th log step with 2 s of past and 8 s of future logged."""
-    return list(range(20, len(scenario.time_s) - TARGET_STEPS, stride))
+    return _sample_steps(len(scenario.time_s), stride)
+
+
+def _sample_steps(log_states: int, stride: int) -> List[int]:
+    return list(range(20, log_states - TARGET_STEPS, stride))
 
 
 @dataclass(frozen=True)
@@ -166,7 +170,7 @@ def _export_scenario(task: Tuple[str, int, int, str]) -> ExportCount:
     name, seed, stride, directory = task
     # Every Synth14 log has LOG_STATES states and the token "<type>_<seed>": when all of its sample files are there,
     # the scenario is not generated again (a resumed export skips what it wrote at file-check speed).
-    expected = range(20, LOG_STATES - TARGET_STEPS, stride)
+    expected = _sample_steps(LOG_STATES, stride)
     if all(os.path.isfile(os.path.join(directory, f"{name}_{seed}_{s:04d}.npz")) for s in expected):
         return ExportCount(0, len(expected))
     scenario = generate(name, seed)
