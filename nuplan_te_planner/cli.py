@@ -54,6 +54,7 @@ def _simulate(args: argparse.Namespace) -> int:
         args.hybrid_horizon,
         args.candidate_sources,
         args.device,
+        args.progress_on_route_only,
     )
     results = run_suite(
         spec, challenges, args.scenarios_per_type, args.seed, args.types, args.workers, progress=not args.quiet
@@ -355,6 +356,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="the TE planner's candidates: ego_modes planner_plan centerline (default: all three)",
     )
     sim.add_argument("--device", default="cpu", help=DEVICE_HELP)
+    sim.add_argument(
+        "--progress-on-route-only",
+        action="store_true",
+        help="score a candidate's progress only until its centre leaves the route's lanes (nuPlan's rule)",
+    )
     sim.add_argument("--out", default="results/synth14")
     sim.add_argument("--quiet", action="store_true")
     sim.set_defaults(func=_simulate)

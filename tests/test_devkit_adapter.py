@@ -193,6 +193,9 @@ def test_planner_configs_instantiate_the_planner(preset, monkeypatch):
     assert planner.name() == preset
     assert planner.config.thresholds == PRESET_THRESHOLDS[preset]
     assert planner.checkpoint_path is None
+    assert planner.config.scorer.progress_on_route_only is False  # PDM-Closed's progress by default
+    override = OmegaConf.merge(config[preset], {"progress_on_route_only": True})
+    assert instantiate(override).config.scorer.progress_on_route_only is True
 
 
 def test_random_weights_are_reproducible_per_seed(light_scenario):

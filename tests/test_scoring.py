@@ -86,6 +86,16 @@ def test_faster_safe_progress_scores_higher():
     assert result.total[0] > result.total[1]
 
 
+def test_progress_on_route_only_stops_counting_where_a_candidate_leaves_the_route():
+    scene = make_scene(ego_speed_mps=10.0, road=RoadSpec(lanes=1, opposite_lanes=1))
+    candidates = [profile(10.0), profile(10.0, y_rate=1.5)]  # on the route lane; into the oncoming one at ~1.2 s
+    anywhere = score(scene, candidates)
+    on_route = score(scene, candidates, config=ScorerConfig(progress_on_route_only=True))
+    assert on_route.progress_m[0] == anywhere.progress_m[0] > 35.0  # 4 s at 10 m/s, never off the route
+    assert anywhere.progress_m[1] > 0.95 * anywhere.progress_m[0]  # projected on the route path from the other lane
+    assert 8.0 < on_route.progress_m[1] < 0.4 * on_route.progress_m[0]  # only the metres before it left
+
+
 # nuPlan: 1 - sum(overspeed over the 41 states) * dt / (2.23 m/s * 4 s)
 @pytest.mark.parametrize("speed, expected", [(16.0, 1.0 - 41 * 0.1 * 1.0 / (2.23 * 4.0)), (20.0, 0.0), (14.0, 1.0)])
 def test_speed_limit_compliance_is_nuplans_formula(speed, expected):

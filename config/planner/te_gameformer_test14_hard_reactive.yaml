@@ -17,5 +17,6 @@ te_gameformer_test14_hard_reactive:
   query_radius_m: 60.0                # lanes and crosswalks (GameFormer-Planner's map query)
   drivable_radius_m: 110.0            # drivable area and stop lines for the scorer
   repair_route: true                  # PDM-Closed's route repair at the first step (false: the route as given)
+  progress_on_route_only: false       # true: a candidate's progress counts until it leaves the route's lanes (nuPlan's rule)
   seed: 0                             # torch seed of the random weights (checkpoint_path: random)
   planner_name: te_gameformer_test14_hard_reactive

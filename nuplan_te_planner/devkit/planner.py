@@ -108,7 +108,9 @@ class TEGameFormerPlanner(AbstractPlanner):
         as GameFormer-Planner does.
     :param seed: torch seed of the random weights (``checkpoint_path="random"``).
     :param planner_name: the name nuPlan files results under.
-    :param config: a complete :class:`PlannerConfig` (Python use); the keyword settings above override its fields.
+    :param config: a complete :class:`PlannerConfig` (Python use); the keyword settings override its fields.
+    :param progress_on_route_only: a candidate's progress counts until its centre leaves the route's lanes
+        (:class:`~nuplan_te_planner.scoring.ScorerConfig`; default False, PDM-Closed's measure).
     """
 
     requires_scenario: bool = False
@@ -130,10 +132,12 @@ class TEGameFormerPlanner(AbstractPlanner):
         seed: int = 0,
         planner_name: str = "te_gameformer",
         config: Optional[PlannerConfig] = None,
+        progress_on_route_only: bool = False,
     ) -> None:
         base = config or PlannerConfig()
         self.config = replace(
             base,
+            scorer=replace(base.scorer, progress_on_route_only=bool(progress_on_route_only)),
             thresholds=None if thresholds is None else tuple(float(t) for t in thresholds),
             freeze_ego=bool(freeze_ego),
             entropy_normalization=str(entropy_normalization),

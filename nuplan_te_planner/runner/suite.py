@@ -43,10 +43,12 @@ class PlannerSpec:
     hybrid_horizon_s: Optional[float] = None
     candidate_sources: Optional[Tuple[str, ...]] = None  # None: PlannerConfig's default (all sources)
     device: str = "cpu"  # the model's torch device (each worker process opens its own CUDA context)
+    progress_on_route_only: bool = False  # ScorerConfig.progress_on_route_only
 
     def planner_config(self):
         """The TE planner's :class:`~nuplan_te_planner.planner.PlannerConfig` (validated on construction)."""
         from nuplan_te_planner.planner import PlannerConfig
+        from nuplan_te_planner.scoring import ScorerConfig
 
         sources = {} if self.candidate_sources is None else {"candidate_sources": tuple(self.candidate_sources)}
         return PlannerConfig(
@@ -54,6 +56,7 @@ class PlannerSpec:
             forecast_mode=self.forecast_mode,
             hybrid_horizon_s=self.hybrid_horizon_s,
             device=self.device,
+            scorer=ScorerConfig(progress_on_route_only=self.progress_on_route_only),
             **sources,
         )
 

@@ -96,6 +96,10 @@ class ScorerConfig:
     driving_direction_window_s: float = 1.0
     progress_threshold_m: float = 2.0
     making_progress_ratio: float = 0.2
+    #: Count a candidate's progress only up to the first step at which its centre leaves the route's lanes and
+    #: connectors (nuPlan credits progress along the expert route only); False: the projection of its last pose on
+    #: the route path, wherever it went (PDM-Closed's measure, whose proposals follow the route anyway).
+    progress_on_route_only: bool = False
     ttc_bound_s: float = 0.95
     ttc_step_s: float = 0.1
     ttc_stopped_speed_mps: float = 5e-3
@@ -200,7 +204,7 @@ class CandidateScorer:
         with timed(timings_ms, "metrics.comfort"):
             comfort = self._comfort(rollout, dt)
         with timed(timings_ms, "metrics.progress"):
-            progress_m = self._progress(center, heading, scoring_map)
+            progress_m = self._progress(center, heading, scoring_map, areas["center_in"])
 
         collision_total = collision * np.where(np.isfinite(red), 0.0, 1.0)
         safe = (collision_total >= 1.0) & (drivable >= 1.0) & (direction >= 1.0)
@@ -421,13 +425,21 @@ class CandidateScorer:
         loss = over.sum(axis=1) * dt / (max(cfg.max_overspeed_mps, 1e-3) * max(duration, dt))
         return direction, np.maximum(0.0, 1.0 - loss)
 
-    def _progress(self, center, heading, scoring_map: ScoringMap) -> np.ndarray:
+    def _progress(self, center, heading, scoring_map: ScoringMap, center_in: Optional[np.ndarray] = None) -> np.ndarray:
+        """Progress [m] of centre sequences ``(C, T+1, 2)`` along the route path; with ``center_in`` ``(C, T+1, E)``
+        and ``progress_on_route_only``, up to the last step before a candidate's centre first leaves the route's
+        lanes (a candidate that starts off them is measured to its end)."""
         path = scoring_map.route_path
         if path is None:
             direction = np.array([np.cos(heading[0, 0]), np.sin(heading[0, 0])])
             return (center[:, -1] - center[:, 0]) @ direction
-        c = center.shape[0]
-        s, _ = path.project(np.concatenate([center[:, 0], center[:, -1]]))
+        c, t1 = center.shape[:2]
+        end = np.full(c, t1 - 1)
+        if self.config.progress_on_route_only and center_in is not None and scoring_map.num_lanes:
+            off_route = ~(center_in & scoring_map.lanes.on_route[None, None, :]).any(-1)  # (C, T+1)
+            leaves = off_route.any(axis=1) & ~off_route[:, 0]
+            end = np.where(leaves, np.argmax(off_route, axis=1) - 1, end)
+        s, _ = path.project(np.concatenate([center[:, 0], center[np.arange(c), end]]))
         return s[c:] - s[:c]
 
     # ---------------------------------------------------------------------------------------------------- TTC
