@@ -8,10 +8,10 @@ TORCH_SPEC ?= torch==2.13.0
 # A GameFormer-Planner state dict for the demo and the nuPlan runs (empty: the shipped checkpoints/synth14_gameformer.pth;
 # random: random weights)
 CHECKPOINT ?=
-# The demo's TE gate: synth14 (calibrated for the shipped checkpoint), the paper's 30,28, or none
-THRESHOLDS ?= synth14
-# The demo's agent forecasts for the scorer: hedged (the shipped checkpoint's best), most_likely, weighted, constant_velocity
-FORECAST ?= hedged
+# The demo runs the shipped checkpoint with the options it runs best with (te-planner's --preset synth14: its calibrated
+# gate, hedged forecasts, the plan head and centre lines as candidates, PDM-Hybrid's output); DEMO_OPTIONS overrides
+# them, e.g. DEMO_OPTIONS="--thresholds 30,28 --forecast-mode most_likely --candidate-sources ego_modes"
+DEMO_OPTIONS ?=
 # make fuzz: hypothesis's seed (another seed, other cases)
 FUZZ_SEED ?= 0
 # make train: minutes per piece (empty: to the end); run it again to continue where it stopped
@@ -40,16 +40,17 @@ bench:
 
 # The project's main job: the TE planner on one scenario of each Synth14 type in all three challenges, then pictures.
 demo:
-	$(PYTHON) -m nuplan_te_planner.cli simulate --planner te_planner --scenarios-per-type 1 --seed 0 --workers 2 --thresholds $(THRESHOLDS) --forecast-mode $(FORECAST) --out results/demo $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
-	$(PYTHON) -m nuplan_te_planner.cli render --type waiting_for_pedestrian_to_cross --seed 0 --thresholds $(THRESHOLDS) --out results/demo/pictures $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(PYTHON) -m nuplan_te_planner.cli simulate --planner te_planner --scenarios-per-type 1 --seed 0 --workers 2 --preset synth14 $(DEMO_OPTIONS) --out results/demo $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(PYTHON) -m nuplan_te_planner.cli render --type waiting_for_pedestrian_to_cross --seed 0 --preset synth14 $(DEMO_OPTIONS) --out results/demo/pictures $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 # The TE planner on Synth14 through nuPlan's own run_simulation, all three challenges (needs nuplan-devkit installed).
 nuplan:
 	$(if $(CHECKPOINT),TE_GAMEFORMER_CHECKPOINT=$(if $(filter random,$(CHECKPOINT)),random,$(abspath $(CHECKPOINT)))) $(PYTHON) -m nuplan_te_planner.cli nuplan --challenge all --planner te_gameformer_synth14 --out results/nuplan worker=sequential
 
-# The shipped checkpoint's recipe (checkpoints/MODEL_CARD.md): Synth14 samples (training seeds 1000-1199, validation
-# 900-909; the suite evaluates seeds 0..), then the resumable training run; `make train MINUTES=60` trains for an
-# hour and stops cleanly, `make train` again continues it. Then: te-planner export-checkpoint $(TRAIN_RUN)/best.pth ...
+# Stage 1 of the shipped checkpoint's recipe (checkpoints/MODEL_CARD.md lists the two stages after it, each from the
+# last one's weights with --init): Synth14 samples (training seeds 1000-1199, validation 900-909; the suite evaluates
+# seeds 0..), then the resumable training run; `make train MINUTES=60` trains for an hour and stops cleanly, `make
+# train` again continues it. Then: te-planner export-checkpoint $(TRAIN_RUN)/best.pth ...
 train:
 	$(PYTHON) -m nuplan_te_planner.cli dataset --out results/train_data/train --seeds 1000 200 --stride 10 --workers 2
 	$(PYTHON) -m nuplan_te_planner.cli dataset --out results/train_data/valid --seeds 900 10 --stride 20 --workers 2

@@ -42,20 +42,27 @@ def _thresholds(text: str):
     return tuple(float(v) for v in text.split(","))
 
 
+def _planner_spec(args: argparse.Namespace):
+    """The planner of ``simulate`` / ``render``: ``--preset``'s options (none: :class:`PlannerSpec`'s defaults), each
+    overridden by the option given on the command line."""
+    from nuplan_te_planner.runner.suite import PlannerSpec
+
+    options = {}
+    if args.preset == "synth14":
+        from nuplan_te_planner.planner import SHIPPED_CHECKPOINT_OPTIONS
+
+        options.update(SHIPPED_CHECKPOINT_OPTIONS)
+    for name in PLANNER_OPTIONS:
+        if hasattr(args, name):  # given on the command line (the options' default is argparse.SUPPRESS)
+            options[name] = getattr(args, name)
+    return PlannerSpec(getattr(args, "planner", "te_planner"), args.checkpoint, device=args.device, **options)
+
+
 def _simulate(args: argparse.Namespace) -> int:
-    from nuplan_te_planner.runner.suite import PlannerSpec, run_suite, runtime_rows, write_results
+    from nuplan_te_planner.runner.suite import run_suite, runtime_rows, write_results
 
     challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
-    spec = PlannerSpec(
-        args.planner,
-        args.checkpoint,
-        args.thresholds,
-        args.forecast_mode,
-        args.hybrid_horizon,
-        args.candidate_sources,
-        args.device,
-        args.progress_on_route_only,
-    )
+    spec = _planner_spec(args)
     results = run_suite(
         spec, challenges, args.scenarios_per_type, args.seed, args.types, args.workers, progress=not args.quiet
     )
@@ -73,12 +80,10 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _render(args: argparse.Namespace) -> int:
-    from nuplan_te_planner.planner import PlannerConfig
-    from nuplan_te_planner.runner.planners import TEPlannerAdapter
     from nuplan_te_planner.scenarios.families import generate
     from nuplan_te_planner.viz.bev import record_run, render
 
-    planner = TEPlannerAdapter.build(args.checkpoint, PlannerConfig(thresholds=args.thresholds, device=args.device))
+    planner = _planner_spec(args).build()
     recorded = record_run(generate(args.type, args.seed), planner, args.challenge)
     for path in render(recorded, args.out, every_s=args.every, gif=args.gif):
         print(path)
@@ -320,6 +325,54 @@ def _export_checkpoint(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The TE planner's options of ``simulate`` and ``render`` (:class:`PlannerSpec` fields) that ``--preset`` sets.
+PLANNER_OPTIONS = ("thresholds", "forecast_mode", "hybrid_horizon_s", "candidate_sources", "progress_on_route_only")
+
+
+def _add_planner_options(parser: argparse.ArgumentParser) -> None:
+    """The TE planner's options; those of :data:`PLANNER_OPTIONS` are left unset unless given (``--preset``, then
+    :class:`PlannerSpec`, fill the rest)."""
+    unset = argparse.SUPPRESS
+    parser.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
+    parser.add_argument(
+        "--preset",
+        choices=["synth14"],
+        default=None,
+        help="synth14: the options the shipped checkpoint runs best with (its calibrated gate, hedged forecasts, "
+        "the plan head and the centre lines as candidates, PDM-Hybrid's output at 2 s; make demo's); options given "
+        "beside it override it",
+    )
+    parser.add_argument("--thresholds", type=_thresholds, default=unset, help=THRESHOLDS_HELP + " (default: 30,28)")
+    parser.add_argument(
+        "--forecast-mode",
+        default=unset,
+        help="the agents' futures the scorer checks: most_likely (default) / weighted (the model's), "
+        "constant_velocity, or hedged (the worst of most_likely and constant_velocity)",
+    )
+    parser.add_argument(
+        "--hybrid-horizon",
+        dest="hybrid_horizon_s",
+        type=float,
+        default=unset,
+        metavar="S",
+        help="PDM-Hybrid's output: the scored winner up to S seconds, the planner head's plan after (default: off)",
+    )
+    parser.add_argument(
+        "--candidate-sources",
+        nargs="+",
+        default=unset,
+        metavar="SOURCE",
+        help="the TE planner's candidates: ego_modes planner_plan centerline (default: all three)",
+    )
+    parser.add_argument(
+        "--progress-on-route-only",
+        action="store_true",
+        default=unset,
+        help="score a candidate's progress only until its centre leaves the route's lanes (nuPlan's rule)",
+    )
+    parser.add_argument("--device", default="cpu", help=DEVICE_HELP)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``te-planner`` command line (every subcommand and option)."""
     parser = argparse.ArgumentParser(prog="te-planner", description=__doc__.splitlines()[0])
@@ -333,34 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--types", nargs="+", default=None, help="scenario types (default: all 14)")
     sim.add_argument("--workers", type=int, default=2)
-    sim.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
-    sim.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0), help=THRESHOLDS_HELP)
-    sim.add_argument(
-        "--forecast-mode",
-        default="most_likely",
-        help="the agents' futures the scorer checks: most_likely / weighted (the model's), constant_velocity, or "
-        "hedged (the worst of most_likely and constant_velocity)",
-    )
-    sim.add_argument(
-        "--hybrid-horizon",
-        type=float,
-        default=None,
-        metavar="S",
-        help="PDM-Hybrid's output: the scored winner up to S seconds, the planner head's plan after (default: off)",
-    )
-    sim.add_argument(
-        "--candidate-sources",
-        nargs="+",
-        default=None,
-        metavar="SOURCE",
-        help="the TE planner's candidates: ego_modes planner_plan centerline (default: all three)",
-    )
-    sim.add_argument("--device", default="cpu", help=DEVICE_HELP)
-    sim.add_argument(
-        "--progress-on-route-only",
-        action="store_true",
-        help="score a candidate's progress only until its centre leaves the route's lanes (nuPlan's rule)",
-    )
+    _add_planner_options(sim)
     sim.add_argument("--out", default="results/synth14")
     sim.add_argument("--quiet", action="store_true")
     sim.set_defaults(func=_simulate)
@@ -368,11 +394,9 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--type", required=True)
     ren.add_argument("--seed", type=int, default=0)
     ren.add_argument("--challenge", default="closed_loop_nonreactive_agents", choices=list(CHALLENGES[1:]))
-    ren.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
-    ren.add_argument("--thresholds", type=_thresholds, default=(30.0, 28.0), help=THRESHOLDS_HELP)
+    _add_planner_options(ren)
     ren.add_argument("--every", type=float, default=3.0, help="seconds between frames")
     ren.add_argument("--gif", action="store_true")
-    ren.add_argument("--device", default="cpu", help=DEVICE_HELP)
     ren.add_argument("--out", default="results/render")
     ren.set_defaults(func=_render)
     nup = sub.add_parser("nuplan", help="nuPlan's run_simulation with planner=te_gameformer (needs nuplan-devkit)")

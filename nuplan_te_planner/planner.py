@@ -46,7 +46,7 @@ from nuplan_te_planner.control import (
 )
 from nuplan_te_planner.features import FeatureBuilder, FeatureConfig
 from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
-from nuplan_te_planner.model.checkpoint import resolve_checkpoint
+from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_THRESHOLDS, resolve_checkpoint
 from nuplan_te_planner.model.modules import FUTURE_DT_S, FUTURE_STEPS
 from nuplan_te_planner.sanitize import sanitize_scene
 from nuplan_te_planner.scene import Scene
@@ -70,6 +70,16 @@ logger = logging.getLogger(__name__)
 
 CANDIDATE_SOURCES = ("ego_modes", "planner_plan", "centerline")
 DECISIONS = ("scored", "emergency_stop", "fallback_stop")
+#: How the shipped Synth14 checkpoint is run best (:class:`PlannerConfig` fields; the ``te_gameformer_synth14``
+#: preset, ``te-planner simulate / render --preset synth14``, ``make demo``; measured in checkpoints/MODEL_CARD.md):
+#: its calibrated gate, forecasts hedged by constant velocity, the plan head and the centre-line proposals as the
+#: candidates (its ego modes fail the junction turns), and PDM-Hybrid's output (the winner to 2 s, then the plan).
+SHIPPED_CHECKPOINT_OPTIONS: Dict[str, object] = {
+    "thresholds": SHIPPED_CHECKPOINT_THRESHOLDS,
+    "forecast_mode": "hedged",
+    "candidate_sources": ("planner_plan", "centerline"),
+    "hybrid_horizon_s": 2.0,
+}
 #: The keys of :attr:`PlanReport.timings_ms` [ms]: features, the gated forward, the agents' forecasts, the map
 #: geometry (cached across steps), the candidates (ego modes, plan, centre-line proposals), the LQR + bicycle
 #: rollouts, the metrics (and each metric group), everything after the model (``scoring``), the whole step.

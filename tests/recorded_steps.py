@@ -25,10 +25,10 @@ SEED = 0
 
 
 def settings() -> Dict[str, Dict[str, object]]:
-    from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_THRESHOLDS
+    from nuplan_te_planner.planner import SHIPPED_CHECKPOINT_OPTIONS
 
     return {
-        "synth14_preset": {"thresholds": SHIPPED_CHECKPOINT_THRESHOLDS, "forecast_mode": "hedged"},
+        "synth14_preset": dict(SHIPPED_CHECKPOINT_OPTIONS),
         "default": {},
     }
 

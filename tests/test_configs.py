@@ -9,7 +9,7 @@ from omegaconf import OmegaConf
 
 from nuplan_te_planner.entropy import NORMALIZATIONS
 from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_THRESHOLDS
-from nuplan_te_planner.planner import CANDIDATE_SOURCES
+from nuplan_te_planner.planner import CANDIDATE_SOURCES, SHIPPED_CHECKPOINT_OPTIONS
 from nuplan_te_planner.scenarios.families import FAMILIES
 from nuplan_te_planner.scoring import FORECAST_MODES
 
@@ -48,9 +48,13 @@ def test_preset_thresholds_and_options(name):
     assert preset.freeze_ego is False
 
 
-#: What the Synth14 preset sets apart from the thresholds: forecasts hedged by constant velocity, which score best
-#: with the shipped checkpoint in closed loop (docs/results.md).
-SYNTH14_OPTIONS = {"forecast_mode": "hedged"}
+#: What the Synth14 preset sets apart from the thresholds: the options the shipped checkpoint runs best with in closed
+#: loop (checkpoints/MODEL_CARD.md), as the planner and the command line's ``--preset synth14`` name them.
+SYNTH14_OPTIONS = {
+    name: list(value) if isinstance(value, tuple) else value
+    for name, value in SHIPPED_CHECKPOINT_OPTIONS.items()
+    if name != "thresholds"
+}
 
 
 def test_presets_differ_only_in_thresholds_and_name():
@@ -89,3 +93,24 @@ def test_the_cli_names_the_shipped_checkpoints_gate_as_the_synth14_preset_does()
     )
     assert parser.parse_args(["simulate", "--thresholds", "30,25"]).thresholds == (30.0, 25.0)
     assert parser.parse_args(["simulate", "--thresholds", "none"]).thresholds is None
+    assert SHIPPED_CHECKPOINT_OPTIONS["thresholds"] == PRESET_THRESHOLDS["te_gameformer_synth14"]
+
+
+def test_the_cli_preset_is_the_synth14_yaml_and_options_beside_it_override_it():
+    from nuplan_te_planner.cli import _planner_spec, build_parser
+    from nuplan_te_planner.runner.suite import PlannerSpec
+
+    parser = build_parser()
+    yaml = _preset("te_gameformer_synth14")
+    for command in (["simulate"], ["render", "--type", "changing_lane"]):
+        spec = _planner_spec(parser.parse_args([*command, "--preset", "synth14"]))
+        assert spec.thresholds == tuple(float(t) for t in yaml.thresholds)
+        assert spec.forecast_mode == yaml.forecast_mode and spec.hybrid_horizon_s == yaml.hybrid_horizon_s
+        assert tuple(spec.candidate_sources) == tuple(yaml.candidate_sources)
+        assert spec.progress_on_route_only is yaml.progress_on_route_only
+        given = parser.parse_args(
+            [*command, "--preset", "synth14", "--thresholds", "none", "--forecast-mode", "weighted"]
+        )
+        assert (_planner_spec(given).thresholds, _planner_spec(given).forecast_mode) == (None, "weighted")
+        assert _planner_spec(given).hybrid_horizon_s == yaml.hybrid_horizon_s
+        assert _planner_spec(parser.parse_args(command)) == PlannerSpec("te_planner")  # no preset: the defaults

@@ -27,7 +27,7 @@ logger = logging.getLogger(__name__)
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "synth14_gameformer.pth"
 #: The TE gate calibrated for the shipped checkpoint (``te-planner calibrate``, half of the active neighbours frozen
 #: before each level on the validation seeds; checkpoints/MODEL_CARD.md). The paper's thresholds are for nuPlan models.
-SHIPPED_CHECKPOINT_THRESHOLDS = (145955.1562, 76627.6406)
+SHIPPED_CHECKPOINT_THRESHOLDS = (17235.8125, 90208.2344)
 #: The checkpoint value that asks for random weights (smoke runs).
 RANDOM_WEIGHTS = "random"
 CHECKPOINT_ENV = "TE_GAMEFORMER_CHECKPOINT"
