@@ -15,9 +15,10 @@ te-planner export-checkpoint RUN_DIR/best.pth checkpoints/NAME.pth   (float16 + 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 from nuplan_te_planner.runner.planners import PLANNERS
 from nuplan_te_planner.runner.simulation import CHALLENGES
@@ -325,8 +326,15 @@ def _export_checkpoint(args: argparse.Namespace) -> int:
     return 0
 
 
-#: The TE planner's options of ``simulate`` and ``render`` (:class:`PlannerSpec` fields) that ``--preset`` sets.
-PLANNER_OPTIONS = ("thresholds", "forecast_mode", "hybrid_horizon_s", "candidate_sources", "progress_on_route_only")
+def _planner_option_names() -> Tuple[str, ...]:
+    from nuplan_te_planner.runner.suite import PlannerSpec
+
+    return tuple(f.name for f in dataclasses.fields(PlannerSpec) if f.name not in ("name", "checkpoint", "device"))
+
+
+#: The TE planner's options of ``simulate`` and ``render``: the :class:`PlannerSpec` fields besides the planner's name,
+#: checkpoint and device, each an option of :func:`_add_planner_options` that ``--preset`` may set.
+PLANNER_OPTIONS = _planner_option_names()
 
 
 def _add_planner_options(parser: argparse.ArgumentParser) -> None:

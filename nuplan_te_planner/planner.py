@@ -417,7 +417,7 @@ class TEPlanner:
         features = self.features.build(scene)
         report.timings_ms["features"] = (time.perf_counter() - t0) * 1000.0
         try:
-            with torch.no_grad():
+            with torch.inference_mode():  # no autograd bookkeeping: the step never backpropagates
                 decoder, plan = self.model(features.tensors(self.config.device))
         except Exception as error:  # any model failure falls back; the cause is logged and reported
             self._note(report, f"model failed ({type(error).__name__}: {error}); planning without it")

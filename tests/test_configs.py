@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import pytest
@@ -114,3 +115,15 @@ def test_the_cli_preset_is_the_synth14_yaml_and_options_beside_it_override_it():
         assert (_planner_spec(given).thresholds, _planner_spec(given).forecast_mode) == (None, "weighted")
         assert _planner_spec(given).hybrid_horizon_s == yaml.hybrid_horizon_s
         assert _planner_spec(parser.parse_args(command)) == PlannerSpec("te_planner")  # no preset: the defaults
+
+
+def test_every_planner_option_of_the_runner_is_an_option_of_simulate_and_render():
+    """A new PlannerSpec field is reachable from the command line (and by --preset) without a second list to keep."""
+    from nuplan_te_planner.cli import PLANNER_OPTIONS, build_parser
+
+    parser = build_parser()
+    subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert {"thresholds", "forecast_mode", "candidate_sources", "hybrid_horizon_s"} <= set(PLANNER_OPTIONS)
+    for command in ("simulate", "render"):
+        dests = {action.dest for action in subparsers.choices[command]._actions}
+        assert set(PLANNER_OPTIONS) <= dests, (command, set(PLANNER_OPTIONS) - dests)

@@ -387,3 +387,28 @@ def test_the_proximity_index_returns_what_nuplans_map_query_returns(light_scenar
             assert [o.id for o in ours[layer]] == [o.id for o in theirs[layer]], (layer, dx, dy, radius)
             compared += len(theirs[layer])
     assert compared > 50  # the comparison saw real objects, not only empty patches
+
+
+def _drivable_union(rings, box):
+    import shapely
+
+    polygons = [shapely.Polygon(rings.element(i)).buffer(0) for i in range(len(rings))]
+    return shapely.intersection(shapely.union_all(polygons), box)
+
+
+def test_the_scene_s_drivable_area_is_nuplans_drivable_area(maps_root):
+    """The scorer's drivable area in nuPlan covers what nuPlan's DRIVABLE_AREA covers (road segments with their
+    shoulders, intersections, car parks), which is the native scene's: a right turn that cuts the junction's corner
+    stays on it (roadblocks and roadblock connectors alone leave out 544 m^2 of corners and shoulders here)."""
+    import shapely
+
+    scenario = build_scenario("starting_right_turn", 0, maps_root)
+    planner = _initialized(_random_planner(), scenario)
+    planner_input = _planner_input(scenario)
+    scene = planner._scenes.build(planner_input.history, planner_input.traffic_light_data)
+    native = scenario.synth14.scene(scenario.synth14.start_step)
+    x, y = native.ego.current_pose[:2]
+    box = shapely.box(x - 50.0, y - 50.0, x + 50.0, y + 50.0)
+    theirs, ours = _drivable_union(native.map.drivable_area, box), _drivable_union(scene.map.drivable_area, box)
+    assert theirs.area > 1000.0
+    assert theirs.difference(ours).area < 0.5 and ours.difference(theirs).area < 0.5

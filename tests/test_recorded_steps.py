@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 from recorded_steps import POSE_STRIDE, RECORD, record_steps, settings, shipped_sha256
 
-#: Poses [m, rad] may differ by float rounding of another BLAS build; decisions and choices must not differ at all.
-POSE_TOLERANCE = 1e-6
-TOTAL_TOLERANCE = 1e-9
+#: Decisions and choices must not differ at all. Poses [m, rad] and totals may differ by the float32 rounding of the
+#: model on another CPU or BLAS build: replayed on an AMD EPYC (AVX-512) against a record made on another machine,
+#: up to 9.7e-5 m and 3.1e-7 (the default setting, whose ego-mode candidates come straight from the model).
+POSE_TOLERANCE = 1e-3
+TOTAL_TOLERANCE = 1e-5
 
 
 @pytest.fixture(scope="module")

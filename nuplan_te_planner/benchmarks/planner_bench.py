@@ -1,8 +1,12 @@
 """Latency of the planner step (features + gated model + candidate simulation and scoring), ``make bench``.
 
 Scenes: :func:`nuplan_te_planner.scenarios.traffic_scene` with 10, 20 and 40 agents (vehicles, pedestrians, cyclists on
-a three-lane road with an oncoming lane), the ego at 10 m/s. The model has random weights (``torch.manual_seed(0)``)
-unless ``--checkpoint`` is given; latency does not depend on the weights except through who the gate freezes.
+a three-lane road with an oncoming lane), the ego at 10 m/s, and the dense city grid
+(:func:`nuplan_te_planner.scenarios.city_grid.city_grid_scene`). The planner is the one users run: the shipped
+checkpoint with its options (``--preset synth14``: its calibrated gate, hedged forecasts, the plan head and centre
+lines as candidates, PDM-Hybrid). ``--preset none`` runs ``PlannerConfig()``'s defaults (the paper's thresholds, all
+three candidate sources); ``--checkpoint PATH`` another state dict, ``--checkpoint random`` random weights
+(``torch.manual_seed(0)``): latency depends on the weights only through who the gate freezes.
 Prints the median and 90th percentile of each stage over ``--runs`` steps after ``--warmup`` steps.
 
 Then the model stage on Synth14 scenes (seed 0, log step 50 of each type, or ``--types``), with the model's padding
@@ -22,7 +26,8 @@ from typing import Dict, List
 import torch
 
 from nuplan_te_planner.model import GameFormer
-from nuplan_te_planner.planner import PLAN_STAGES, PlannerConfig, TEPlanner
+from nuplan_te_planner.model.checkpoint import RANDOM_WEIGHTS
+from nuplan_te_planner.planner import PLAN_STAGES, SHIPPED_CHECKPOINT_OPTIONS, PlannerConfig, TEPlanner
 from nuplan_te_planner.scenarios import traffic_scene
 from nuplan_te_planner.scenarios.city_grid import city_grid_scene
 from nuplan_te_planner.scene import Scene
@@ -103,22 +108,32 @@ def main(argv=None) -> None:
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--checkpoint", default=None)
+    parser.add_argument(
+        "--checkpoint", default=None, help=f"a state dict, or {RANDOM_WEIGHTS!r} (default: the shipped checkpoint)"
+    )
+    parser.add_argument(
+        "--preset",
+        default="synth14",
+        choices=["synth14", "none"],
+        help="synth14: the shipped checkpoint's options; none: PlannerConfig's defaults",
+    )
     parser.add_argument("--synth14-runs", type=int, default=5, help="steps per Synth14 scene and trim setting")
     parser.add_argument("--types", nargs="+", default=None, help="Synth14 types (default: all 14)")
     args = parser.parse_args(argv)
     logging.getLogger("nuplan_te_planner").setLevel(logging.ERROR)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    config = PlannerConfig()
+    config = PlannerConfig(**SHIPPED_CHECKPOINT_OPTIONS) if args.preset == "synth14" else PlannerConfig()
     planner = (
-        TEPlanner(checkpoint_path=args.checkpoint, config=config)
-        if args.checkpoint
-        else TEPlanner(GameFormer().eval(), config=config)
+        TEPlanner(GameFormer().eval(), config=config)
+        if args.checkpoint == RANDOM_WEIGHTS
+        else TEPlanner(checkpoint_path=args.checkpoint, config=config)
     )
+    weights = "random weights" if args.checkpoint == RANDOM_WEIGHTS else args.checkpoint or "the shipped checkpoint"
     print(
-        f"planner step, gate {config.thresholds}, sources {config.candidate_sources}, "
-        f"forecasts {config.forecast_mode}, torch threads {args.threads}, {args.runs} rounds\n"
+        f"planner step, {weights}, preset {args.preset}: gate {config.thresholds}, sources "
+        f"{config.candidate_sources}, forecasts {config.forecast_mode}, hybrid {config.hybrid_horizon_s}, "
+        f"torch threads {args.threads}, {args.runs} rounds\n"
     )
     scenes = bench_scenes()
     print(format_tables(bench(scenes, planner, args.warmup, args.runs), "cpu"))

@@ -9,8 +9,9 @@ What it reads, as GameFormer-Planner's ``observation_adapter`` does:
 * **Agents**: every tracked object of those steps, by track token. Vehicles, pedestrians and bicycles are agents for
   the model; cones, barriers, signs and generic objects become ``STATIC_OBJECT`` (the scorer's obstacles only).
 * **Map**: ``get_proximal_map_objects`` within ``query_radius_m`` (a square patch, as the devkit's vector-map
-  builders query) for lanes, lane connectors and crosswalks; within ``drivable_radius_m`` for roadblocks, roadblock
-  connectors and car parks (the drivable area the scorer checks) and stop lines. Lane geometry is cached per map
+  builders query) for lanes, lane connectors and crosswalks; within ``drivable_radius_m`` for the drivable area the
+  scorer checks (nuPlan's DRIVABLE_AREA layer: road segments, intersections, generic drivable areas, car parks) and
+  stop lines. Lane geometry is cached per map
   object id, so a step only pays for the spatial query. On nuPlan's own ``NuPlanMap`` that query runs on an STRtree
   of each layer's geometries, built once per map (:class:`ProximityIndex`): the same objects in the same order as
   ``get_proximal_map_objects``, without the two copies of the layer's GeoDataFrame that it makes per layer and call
@@ -66,7 +67,16 @@ AGENT_TYPE_OF: Dict[TrackedObjectType, AgentType] = {
 }
 
 _LANE_LAYERS = (SemanticMapLayer.LANE, SemanticMapLayer.LANE_CONNECTOR)
-_DRIVABLE_LAYERS = (SemanticMapLayer.ROADBLOCK, SemanticMapLayer.ROADBLOCK_CONNECTOR, SemanticMapLayer.CARPARK_AREA)
+#: The drivable area the scorer checks on a map API other than ``NuPlanMap``. nuPlan's DRIVABLE_AREA (what its
+#: ``drivable_area_compliance`` measures) is the union of road segments, intersections, generic drivable areas and car
+#: parks, which ``get_proximal_map_objects`` cannot query; roadblocks and roadblock connectors stand in for the road
+#: segments there. On a ``NuPlanMap`` the DRIVABLE_AREA layer itself is read (:meth:`ProximityIndex.drivable_rings`).
+_DRIVABLE_LAYERS = (
+    SemanticMapLayer.ROADBLOCK,
+    SemanticMapLayer.ROADBLOCK_CONNECTOR,
+    SemanticMapLayer.INTERSECTION,
+    SemanticMapLayer.CARPARK_AREA,
+)
 
 
 def _ring(polygon: object) -> np.ndarray:
@@ -101,6 +111,7 @@ class ProximityIndex:
     def __init__(self, map_api: NuPlanMap) -> None:
         self.map_api = map_api
         self._layers: Dict[SemanticMapLayer, Tuple[shapely.STRtree, np.ndarray]] = {}
+        self._drivable: Optional[Tuple[shapely.STRtree, np.ndarray, Dict[int, np.ndarray]]] = None
 
     def _layer(self, layer: SemanticMapLayer) -> Tuple[shapely.STRtree, np.ndarray]:
         entry = self._layers.get(layer)
@@ -109,6 +120,24 @@ class ProximityIndex:
             geometries = np.asarray(frame["geometry"].values, dtype=object)
             entry = self._layers[layer] = (shapely.STRtree(geometries), frame["fid"].to_numpy())
         return entry
+
+    def drivable_rings(self, point: Point2D, radius: float) -> List[np.ndarray]:
+        """Exterior rings ``(P, 2)`` of nuPlan's DRIVABLE_AREA polygons (road segments, intersections, generic drivable
+        areas, car parks: the layer its ``drivable_area_compliance`` reads) that meet the square patch of half side
+        ``radius`` around ``point``, in the layer's row order (each ring computed once per map)."""
+        if self._drivable is None:
+            frame = self.map_api._get_vector_map_layer(SemanticMapLayer.DRIVABLE_AREA)
+            geometries = np.asarray(frame["geometry"].values, dtype=object)
+            self._drivable = (shapely.STRtree(geometries), geometries, {})
+        tree, geometries, rings = self._drivable
+        patch = shapely.box(point.x - radius, point.y - radius, point.x + radius, point.y + radius)
+        out = []
+        for row in np.sort(tree.query(patch, predicate="intersects")):
+            ring = rings.get(row)
+            if ring is None:
+                ring = rings[row] = _ring(geometries[row])
+            out.append(ring)
+        return out
 
     def query(
         self, point: Point2D, radius: float, layers: Sequence[SemanticMapLayer]
@@ -156,11 +185,27 @@ class SceneBuilder:
         self, point: Point2D, radius: float, layers: Sequence[SemanticMapLayer]
     ) -> Dict[SemanticMapLayer, List[MapObject]]:
         """``get_proximal_map_objects`` of the current ``map_api`` (:class:`ProximityIndex` for a ``NuPlanMap``)."""
-        if not isinstance(self.map_api, NuPlanMap):
+        index = self._proximity_index()
+        if index is None:
             return self.map_api.get_proximal_map_objects(point, radius, list(layers))
+        return index.query(point, radius, layers)
+
+    def _proximity_index(self) -> Optional[ProximityIndex]:
+        """The STRtree index of a ``NuPlanMap`` (built once per map); None for any other map API."""
+        if not isinstance(self.map_api, NuPlanMap):
+            return None
         if self._index is None or self._index.map_api is not self.map_api:
             self._index = ProximityIndex(self.map_api)
-        return self._index.query(point, radius, layers)
+        return self._index
+
+    def drivable_rings(self, point: Point2D, radius: float) -> List[np.ndarray]:
+        """The drivable-area rings around ``point``: nuPlan's DRIVABLE_AREA layer on a ``NuPlanMap``, else the
+        polygons of :data:`_DRIVABLE_LAYERS`."""
+        index = self._proximity_index()
+        if index is not None:
+            return index.drivable_rings(point, radius)
+        wide = self.map_api.get_proximal_map_objects(point, radius, list(_DRIVABLE_LAYERS))
+        return [r for layer in _DRIVABLE_LAYERS for r in self._rings_of(layer, wide)]
 
     def set_route(self, route_roadblock_ids: Sequence[str]) -> None:
         """Replace the route (e.g. by its repair, :mod:`nuplan_te_planner.route`); later scenes use it."""
@@ -259,7 +304,7 @@ class SceneBuilder:
         """Lanes, crosswalks, drivable area and stop lines around ``center_xy`` (global frame)."""
         point = Point2D(float(center_xy[0]), float(center_xy[1]))
         near = self.proximal_map_objects(point, self.query_radius_m, [*_LANE_LAYERS, SemanticMapLayer.CROSSWALK])
-        wide = self.proximal_map_objects(point, self.drivable_radius_m, [*_DRIVABLE_LAYERS, SemanticMapLayer.STOP_LINE])
+        wide = self.proximal_map_objects(point, self.drivable_radius_m, [SemanticMapLayer.STOP_LINE])
         records = [
             self._lane(obj, layer == SemanticMapLayer.LANE_CONNECTOR)
             for layer in _LANE_LAYERS
@@ -268,7 +313,7 @@ class SceneBuilder:
         lights = {str(d.lane_connector_id): int(d.status.value) for d in traffic_light_data}
         lanes = self._lane_set(records, lights)
         crosswalks = PolylineSet.from_arrays(self._rings_of(SemanticMapLayer.CROSSWALK, near))
-        drivable = PolylineSet.from_arrays([r for layer in _DRIVABLE_LAYERS for r in self._rings_of(layer, wide)])
+        drivable = PolylineSet.from_arrays(self.drivable_rings(point, self.drivable_radius_m))
         stop_lines = PolylineSet.from_arrays(self._rings_of(SemanticMapLayer.STOP_LINE, wide))
         return MapContext(lanes=lanes, crosswalks=crosswalks, drivable_area=drivable, stop_lines=stop_lines)
 

@@ -157,6 +157,16 @@ def _savgol(values: np.ndarray, window: int, order: int, deriv: int = 0, delta: 
     return values @ _savgol_operator(values.shape[-1], window, order, deriv, float(delta)).T
 
 
+def _center_gap2(center: np.ndarray, forecasts: AgentForecasts) -> np.ndarray:
+    """Squared distance [m^2] between the ego's box centre ``(C, T+1, 2)`` and each agent's forecast position, per
+    (candidate, step, agent, mode): ``(C, T+1, A, M)``."""
+    t1 = center.shape[1]
+    agent_xy = forecasts.pose[:, :, :t1, :2]  # (A, M, T+1, 2)
+    dx = center[:, :, None, None, 0] - np.transpose(agent_xy[..., 0], (2, 0, 1))[None]
+    dy = center[:, :, None, None, 1] - np.transpose(agent_xy[..., 1], (2, 0, 1))[None]
+    return dx * dx + dy * dy
+
+
 class CandidateScorer:
     """Scores rollouts with nuPlan's metrics; see the module docstring."""
 
@@ -193,14 +203,17 @@ class CandidateScorer:
         with timed(timings_ms, "metrics.areas"):
             areas = self._ego_areas(center, corners, heading, scoring_map)
         with timed(timings_ms, "metrics.collisions"):
-            collision, fault_time, fault_events = self._collisions(rollout, center, corners, forecasts, areas, dt)
+            center_gap2 = _center_gap2(center, forecasts)  # shared with TTC
+            collision, fault_time, fault_events = self._collisions(
+                rollout, center, corners, forecasts, areas, center_gap2, dt
+            )
             red = self._red_lights(corners, scoring_map, dt)
         with timed(timings_ms, "metrics.drivable"):
             drivable = self._drivable(areas, scoring_map)
         with timed(timings_ms, "metrics.lanes"):
             direction, speed_limit = self._lane_metrics(rollout, center, areas, scoring_map, dt)
         with timed(timings_ms, "metrics.ttc"):
-            ttc = self._ttc(rollout, center, corners, forecasts, areas, fault_events, dt)
+            ttc = self._ttc(rollout, center, corners, forecasts, areas, fault_events, center_gap2, dt)
         with timed(timings_ms, "metrics.comfort"):
             comfort = self._comfort(rollout, dt)
         with timed(timings_ms, "metrics.progress"):
@@ -274,9 +287,9 @@ class CandidateScorer:
         size = forecasts.size_m[:, None, None, :]
         return box_corners(pose[..., :2], pose[..., 2], size[..., 0], size[..., 1])  # (A, M, T+1, 4, 2)
 
-    def _collisions(self, rollout, center, corners, forecasts: AgentForecasts, areas, dt):
+    def _collisions(self, rollout, center, corners, forecasts: AgentForecasts, areas, center_gap2, dt):
         """Collision multiplier ``(C,)``, time of the first likely at-fault collision ``(C,)`` and the first-collision
-        step per (candidate, agent, mode) ``(C, A, M)`` (``T + 1`` = never)."""
+        step per (candidate, agent, mode) ``(C, A, M)`` (``T + 1`` = never). ``center_gap2``: :func:`_center_gap2`."""
         cfg = self.config
         c, t1 = center.shape[:2]
         a, m = len(forecasts), forecasts.pose.shape[1]
@@ -287,9 +300,7 @@ class CandidateScorer:
         agent_corners = self._agent_corners(forecasts, t1 - 1)
         ego_radius = 0.5 * np.hypot(self.vehicle.length_m, self.vehicle.width_m)
         agent_radius = 0.5 * np.hypot(forecasts.size_m[:, 0], forecasts.size_m[:, 1])
-        # (C, T+1, A, M) centre distances
-        gap = center[:, :, None, None, :] - np.transpose(agent_pose[..., :2], (2, 0, 1, 3))[None]
-        near = (gap**2).sum(-1) <= (ego_radius + agent_radius[None, None, :, None]) ** 2
+        near = center_gap2 <= (ego_radius + agent_radius[None, None, :, None]) ** 2  # (C, T+1, A, M)
         ci, ti, ai, mi = np.nonzero(near)
         hit = polygons_overlap(corners[ci, ti], agent_corners[ai, mi, ti])
         overlap = np.zeros_like(near)
@@ -443,7 +454,9 @@ class CandidateScorer:
         return s[c:] - s[:c]
 
     # ---------------------------------------------------------------------------------------------------- TTC
-    def _ttc(self, rollout, center, corners, forecasts: AgentForecasts, areas, first_collision, dt) -> np.ndarray:
+    def _ttc(
+        self, rollout, center, corners, forecasts: AgentForecasts, areas, first_collision, center_gap2, dt
+    ) -> np.ndarray:
         cfg = self.config
         c, t1 = center.shape[:2]
         a, m = len(forecasts), forecasts.pose.shape[1]
@@ -457,12 +470,11 @@ class CandidateScorer:
         reach = 0.5 * np.hypot(self.vehicle.length_m, self.vehicle.width_m) + 0.5 * np.hypot(
             forecasts.size_m[:, 0], forecasts.size_m[:, 1]
         )
-        gap2 = ((center[:, :, None, None, :] - agent_pose[None, ..., :2]) ** 2).sum(-1)  # (C, T+1, A, M)
         horizon = taus[-1] if len(taus) else 0.0
         bound = reach[None, None, :, None] + horizon * (ego_speed[:, :, None, None] + agent_speed[None])
         moving = ego_speed >= cfg.ttc_stopped_speed_mps
         not_collided = np.arange(t1)[None, :, None, None] < first_collision[:, None]  # (C, T+1, A, M)
-        ci, ti, ai, mi = np.nonzero((gap2 <= bound**2) & moving[:, :, None, None] & not_collided)
+        ci, ti, ai, mi = np.nonzero((center_gap2 <= bound**2) & moving[:, :, None, None] & not_collided)
         violation = np.zeros((c, a, m), dtype=bool)
         if len(ci) and len(taus):
             angle = relative_angle(rollout.pose[ci, ti], agent_pose[ti, ai, mi, :2])
@@ -477,8 +489,10 @@ class CandidateScorer:
             agent_velocity = agent_speed[ti, ai, mi][:, None] * agent_dir
             # Bounding-circle test at every projection time, SAT only where the circles meet.
             relative = center[ci, ti] - agent_pose[ti, ai, mi, :2]  # (N, 2)
-            moved = relative[:, None, :] + taus[None, :, None] * (ego_velocity - agent_velocity)[:, None, :]
-            ni, ki = np.nonzero((moved**2).sum(-1) <= reach[ai][:, None] ** 2)
+            closing = ego_velocity - agent_velocity  # (N, 2)
+            moved_x = relative[:, None, 0] + taus[None, :] * closing[:, None, 0]  # (N, K) relative position [m]
+            moved_y = relative[:, None, 1] + taus[None, :] * closing[:, None, 1]
+            ni, ki = np.nonzero(moved_x * moved_x + moved_y * moved_y <= reach[ai][:, None] ** 2)
             if len(ni):
                 agent_box = box_corners(
                     agent_pose[ti[ni], ai[ni], mi[ni], :2],
