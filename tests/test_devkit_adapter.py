@@ -412,3 +412,27 @@ def test_the_scene_s_drivable_area_is_nuplans_drivable_area(maps_root):
     theirs, ours = _drivable_union(native.map.drivable_area, box), _drivable_union(scene.map.drivable_area, box)
     assert theirs.area > 1000.0
     assert theirs.difference(ours).area < 0.5 and ours.difference(theirs).area < 0.5
+
+
+def test_scenes_built_step_by_step_equal_scenes_built_afresh(light_scenario):
+    """The scene builder reads each observation once and reuses it while the buffer rolls on: the agents it gives at
+    every step are those a new builder (nothing cached) reads from the same buffer."""
+    from nuplan_te_planner.devkit.scene_builder import SceneBuilder
+
+    planner = _initialized(_random_planner(), light_scenario)
+    planner_input = _planner_input(light_scenario)
+    history = planner_input.history
+    rolling = planner._scenes
+    route = rolling.route_roadblock_ids
+    for iteration in range(1, 6):
+        history.append(
+            light_scenario.get_ego_state_at_iteration(iteration),
+            light_scenario.get_tracked_objects_at_iteration(iteration),
+        )
+        ours = rolling.build(history, planner_input.traffic_light_data, iteration)
+        fresh = SceneBuilder(light_scenario.map_api, route).build(history, planner_input.traffic_light_data, iteration)
+        assert ours.agents.track_tokens == fresh.agents.track_tokens and len(ours.agents) > 0
+        np.testing.assert_array_equal(ours.agents.observed, fresh.agents.observed)
+        for name in ("pose", "velocity", "size"):
+            np.testing.assert_array_equal(getattr(ours.agents, name), getattr(fresh.agents, name))
+    assert 0 < len(rolling._observations) <= 64

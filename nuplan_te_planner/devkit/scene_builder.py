@@ -7,15 +7,16 @@ What it reads, as GameFormer-Planner's ``observation_adapter`` does:
   nuPlan simulation, 0.05 s where a scenario is not subsampled; a short buffer repeats its oldest state, which the
   feature builder then sees as a standing start, like the devkit's padding).
 * **Agents**: every tracked object of those steps, by track token. Vehicles, pedestrians and bicycles are agents for
-  the model; cones, barriers, signs and generic objects become ``STATIC_OBJECT`` (the scorer's obstacles only).
+  the model; cones, barriers, signs and generic objects become ``STATIC_OBJECT`` (the scorer's obstacles only). Each
+  observation object is read once (consecutive steps share 20 of their 21) and its agents kept for later steps.
 * **Map**: ``get_proximal_map_objects`` within ``query_radius_m`` (a square patch, as the devkit's vector-map
   builders query) for lanes, lane connectors and crosswalks; within ``drivable_radius_m`` for the drivable area the
   scorer checks (nuPlan's DRIVABLE_AREA layer: road segments, intersections, generic drivable areas, car parks) and
-  stop lines. Lane geometry is cached per map
-  object id, so a step only pays for the spatial query. On nuPlan's own ``NuPlanMap`` that query runs on an STRtree
-  of each layer's geometries, built once per map (:class:`ProximityIndex`): the same objects in the same order as
-  ``get_proximal_map_objects``, without the two copies of the layer's GeoDataFrame that it makes per layer and call
-  (most of a step's map time). Any other map API (a wrapper, a test double) is queried through its own method.
+  stop lines. Lane geometry is cached per map object id, so a step only pays for the spatial query. On nuPlan's own
+  ``NuPlanMap`` that query runs on an STRtree of each layer's geometries, built once per map
+  (:class:`ProximityIndex`): the same objects in the same order as ``get_proximal_map_objects``, without the two
+  copies of the layer's GeoDataFrame that it makes per layer and call (most of a step's map time). Any other map API
+  (a wrapper, a test double) is queried through its own method.
 * **Route**: ``on_route`` marks lanes whose roadblock is one of the route's roadblock (connector) ids (the planner
   repairs the route at its first step, :meth:`SceneBuilder.set_route`); traffic light states come from
   ``traffic_light_data`` by lane connector id.
@@ -24,6 +25,7 @@ What it reads, as GameFormer-Planner's ``observation_adapter`` does:
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -151,6 +153,23 @@ class ProximityIndex:
         return found
 
 
+#: Observations whose agents :class:`SceneBuilder` keeps read (two history buffers' worth).
+_OBSERVATION_CACHE_SIZE = 64
+
+
+@dataclass(frozen=True)
+class _ObservedAgents:
+    """The agents of one ``DetectionsTracks``: track tokens, core agent types, box centres ``(n, 3)`` [m, rad],
+    velocities ``(n, 2)`` [m/s] and sizes ``(n, 2)`` [m] (global frame), and how many repeated tokens were dropped."""
+
+    tokens: Tuple[str, ...]
+    kinds: Tuple[int, ...]
+    pose: np.ndarray
+    velocity: np.ndarray
+    size: np.ndarray
+    repeated: int
+
+
 class SceneBuilder:
     """Builds the :class:`Scene` of each planning step from nuPlan's inputs; one per simulation (it caches the map).
 
@@ -180,6 +199,7 @@ class SceneBuilder:
         self._lanes: Dict[str, _LaneRecord] = {}
         self._rings: Dict[Tuple[int, str], np.ndarray] = {}
         self._index: Optional[ProximityIndex] = None
+        self._observations: Dict[int, Tuple[object, _ObservedAgents]] = {}
 
     def proximal_map_objects(
         self, point: Point2D, radius: float, layers: Sequence[SemanticMapLayer]
@@ -257,45 +277,68 @@ class SceneBuilder:
 
     # ------------------------------------------------------------------------------------------------ agents
     def agents_history(self, observations: List[object]) -> AgentsHistory:
-        """Per-step ``DetectionsTracks`` -> every tracked object over those steps, by track token (global frame)."""
+        """Per-step ``DetectionsTracks`` -> every tracked object over those steps, by track token (global frame).
+
+        Each observation is read once (:meth:`_observed_agents`, cached by object): consecutive steps share all but
+        one of their 21 observations."""
         steps = len(observations)
-        per_step = []
-        repeated = 0
-        for observation in observations:
-            if not isinstance(observation, DetectionsTracks):
-                raise ValueError(f"TE planner observes DetectionsTracks, got {type(observation).__name__}")
-            objects = [o for o in observation.tracked_objects.tracked_objects if o.tracked_object_type in AGENT_TYPE_OF]
-            first = {id(o) for o in {o.track_token: o for o in objects[::-1]}.values()}  # the first of each token
-            if len(first) < len(objects):
-                repeated += len(objects) - len(first)
-                objects = [o for o in objects if id(o) in first]
-            per_step.append(objects)
+        per_step = [self._observed_agents(observation) for observation in observations]
+        repeated = sum(record.repeated for record in per_step)
         if repeated:
             logger.warning("%d tracked objects repeat an earlier track token of their step: kept the first", repeated)
         tokens: Dict[str, int] = {}
         kinds: List[int] = []
-        for objects in per_step:
-            for o in objects:
-                if o.track_token not in tokens:
-                    tokens[o.track_token] = len(tokens)
-                    kinds.append(int(AGENT_TYPE_OF[o.tracked_object_type]))
+        for record in per_step:
+            for token, kind in zip(record.tokens, record.kinds):
+                if token not in tokens:
+                    tokens[token] = len(tokens)
+                    kinds.append(kind)
         a = len(tokens)
         observed = np.zeros((steps, a), dtype=bool)
         pose = np.full((steps, a, 3), np.nan)
         velocity = np.full((steps, a, 2), np.nan)
         size = np.full((steps, a, 2), np.nan)
-        for t, objects in enumerate(per_step):
-            if not objects:
+        for t, record in enumerate(per_step):
+            if not record.tokens:
                 continue
-            column = np.array([tokens[o.track_token] for o in objects], dtype=np.int64)
+            column = np.array([tokens[token] for token in record.tokens], dtype=np.int64)
             observed[t, column] = True
-            pose[t, column] = [[o.center.x, o.center.y, o.center.heading] for o in objects]
-            velocity[t, column] = [
-                [o.velocity.x, o.velocity.y] if hasattr(o, "velocity") and o.velocity is not None else [0.0, 0.0]
-                for o in objects
-            ]
-            size[t, column] = [[o.box.length, o.box.width] for o in objects]
+            pose[t, column] = record.pose
+            velocity[t, column] = record.velocity
+            size[t, column] = record.size
         return AgentsHistory(tuple(tokens), np.array(kinds, dtype=np.int64), observed, pose, velocity, size)
+
+    def _observed_agents(self, observation: object) -> _ObservedAgents:
+        """The agents of one observation (the first object of each track token), read once per observation object."""
+        cached = self._observations.get(id(observation))
+        if cached is not None and cached[0] is observation:
+            return cached[1]
+        if not isinstance(observation, DetectionsTracks):
+            raise ValueError(f"TE planner observes DetectionsTracks, got {type(observation).__name__}")
+        objects = [o for o in observation.tracked_objects.tracked_objects if o.tracked_object_type in AGENT_TYPE_OF]
+        first = {id(o) for o in {o.track_token: o for o in objects[::-1]}.values()}  # the first of each token
+        repeated = len(objects) - len(first)
+        if repeated:
+            objects = [o for o in objects if id(o) in first]
+        record = _ObservedAgents(
+            tokens=tuple(o.track_token for o in objects),
+            kinds=tuple(int(AGENT_TYPE_OF[o.tracked_object_type]) for o in objects),
+            pose=np.array([[o.center.x, o.center.y, o.center.heading] for o in objects], dtype=np.float64),
+            velocity=np.array(
+                [
+                    [o.velocity.x, o.velocity.y] if hasattr(o, "velocity") and o.velocity is not None else [0.0, 0.0]
+                    for o in objects
+                ],
+                dtype=np.float64,
+            ),
+            size=np.array([[o.box.length, o.box.width] for o in objects], dtype=np.float64),
+            repeated=repeated,
+        )
+        if len(self._observations) >= _OBSERVATION_CACHE_SIZE:
+            self._observations.pop(next(iter(self._observations)))  # the oldest
+        # the observation is kept with its record, so that its id cannot be reused while the entry lives
+        self._observations[id(observation)] = (observation, record)
+        return record
 
     # ------------------------------------------------------------------------------------------------ map
     def map_context(
