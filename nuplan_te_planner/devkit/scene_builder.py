@@ -286,27 +286,31 @@ class SceneBuilder:
         repeated = sum(record.repeated for record in per_step)
         if repeated:
             logger.warning("%d tracked objects repeat an earlier track token of their step: kept the first", repeated)
-        tokens: Dict[str, int] = {}
-        kinds: List[int] = []
-        for record in per_step:
-            for token, kind in zip(record.tokens, record.kinds):
-                if token not in tokens:
-                    tokens[token] = len(tokens)
-                    kinds.append(kind)
-        a = len(tokens)
+        # every (step, agent) row of the window, then one column per track token in order of first appearance
+        lengths = np.array([len(record.tokens) for record in per_step], dtype=np.int64)
+        row_tokens = np.array([token for record in per_step for token in record.tokens], dtype=object)
+        row_kinds = np.array([kind for record in per_step for kind in record.kinds], dtype=np.int64)
+        if len(row_tokens):
+            _, first_row, row_unique = np.unique(row_tokens, return_index=True, return_inverse=True)
+            order = np.argsort(first_row)  # unique tokens by first appearance
+            column_of_unique = np.empty(len(order), dtype=np.int64)
+            column_of_unique[order] = np.arange(len(order))
+            row_column = column_of_unique[row_unique.reshape(-1)]
+            first_rows = first_row[order]
+        else:
+            row_column = first_rows = np.zeros(0, dtype=np.int64)
+        a = len(first_rows)
+        row_step = np.repeat(np.arange(steps), lengths)
         observed = np.zeros((steps, a), dtype=bool)
         pose = np.full((steps, a, 3), np.nan)
         velocity = np.full((steps, a, 2), np.nan)
         size = np.full((steps, a, 2), np.nan)
-        for t, record in enumerate(per_step):
-            if not record.tokens:
-                continue
-            column = np.array([tokens[token] for token in record.tokens], dtype=np.int64)
-            observed[t, column] = True
-            pose[t, column] = record.pose
-            velocity[t, column] = record.velocity
-            size[t, column] = record.size
-        return AgentsHistory(tuple(tokens), np.array(kinds, dtype=np.int64), observed, pose, velocity, size)
+        if len(row_column):
+            observed[row_step, row_column] = True
+            pose[row_step, row_column] = np.concatenate([r.pose for r in per_step if r.tokens])
+            velocity[row_step, row_column] = np.concatenate([r.velocity for r in per_step if r.tokens])
+            size[row_step, row_column] = np.concatenate([r.size for r in per_step if r.tokens])
+        return AgentsHistory(tuple(row_tokens[first_rows]), row_kinds[first_rows], observed, pose, velocity, size)
 
     def _observed_agents(self, observation: object) -> _ObservedAgents:
         """The agents of one observation (the first object of each track token), read once per observation object."""
