@@ -220,6 +220,7 @@ def _train(args: argparse.Namespace) -> int:
             zero_init_plan_output=args.zero_init_plan_output,
             precision=args.precision,
             dropout=args.dropout,
+            motion_prior=args.motion_prior,
             **{k: defaults[k] if v is None else v for k, v in workflow.items()},
         )
         out, train_dir, valid_dir, init = args.out, args.train, args.valid, args.init
@@ -501,6 +502,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--checkpoint-every-steps", type=int, default=None, metavar="K", help="save the training state")
     tr.add_argument("--validate-every-steps", type=int, default=None, metavar="N", help="a curve.csv row")
     tr.add_argument("--init", default=None, help="a state dict to start from")
+    tr.add_argument(
+        "--motion-prior",
+        default=None,
+        choices=["none", "constant_velocity"],
+        help="what the decoders' means are offsets from: the agent's current position (none, GameFormer-Planner) or "
+        "its constant-velocity path; default: none, or the --init checkpoint's own",
+    )
     tr.add_argument(
         "--control-bound-weight",
         type=float,

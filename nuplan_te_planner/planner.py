@@ -73,7 +73,8 @@ DECISIONS = ("scored", "emergency_stop", "fallback_stop")
 #: How the shipped Synth14 checkpoint is run best (:class:`PlannerConfig` fields; the ``te_gameformer_synth14``
 #: preset, ``te-planner simulate / render --preset synth14``, ``make demo``; measured in checkpoints/MODEL_CARD.md):
 #: its calibrated gate, forecasts hedged by constant velocity, the plan head and the centre-line proposals as the
-#: candidates (its ego modes fail the junction turns), and PDM-Hybrid's output (the winner to 2 s, then the plan).
+#: candidates (its ego modes alone lose junction turns and lane changes), and PDM-Hybrid's output (the winner to 2 s,
+#: then the plan).
 SHIPPED_CHECKPOINT_OPTIONS: Dict[str, object] = {
     "thresholds": SHIPPED_CHECKPOINT_THRESHOLDS,
     "forecast_mode": "hedged",

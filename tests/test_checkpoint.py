@@ -117,3 +117,47 @@ def test_export_checkpoint_writes_float16_and_its_digest(tmp_path, model, capsys
     assert target.stat().st_size < 0.6 * source.stat().st_size
     load_gameformer(target)  # verifies the digest beside it
     assert main(["export-checkpoint", str(tmp_path / "none.pth"), str(target)]) == 2
+
+
+def test_a_constant_velocity_model_starts_every_mode_on_the_constant_velocity_path(model, inputs):
+    from nuplan_te_planner.model.modules import FUTURE_DT_S
+    from nuplan_te_planner.training.trainer import with_motion_prior
+
+    converted = with_motion_prior(model, "constant_velocity").eval()
+    assert converted.motion_prior == "constant_velocity" and model.motion_prior == "none"
+    with torch.no_grad():
+        outputs, _ = converted(inputs)
+        original, _ = model(inputs)
+    current = torch.cat([inputs["ego_agent_past"][:, None, -1, :5], inputs["neighbor_agents_past"][:, :10, -1, :5]], 1)
+    times_s = torch.arange(1, 81) * FUTURE_DT_S
+    expected = current[:, :, None, None, :2] + current[:, :, None, None, 3:5] * times_s[:, None]  # (B, N, 1, 80, 2)
+    valid = outputs["agent_valid"]
+    for level in range(3):
+        means = outputs[f"level_{level}_interactions"][..., :2]
+        assert torch.allclose(means[valid], expected.expand_as(means)[valid], atol=1e-4), level
+        # the log-sigmas keep the weights they had: the level-0 ones are the original model's
+    assert torch.equal(outputs["level_0_interactions"][..., 2:], original["level_0_interactions"][..., 2:])
+
+
+def test_the_motion_prior_travels_with_the_checkpoint(tmp_path, model, inputs):
+    from nuplan_te_planner.model.checkpoint import architecture_of, read_state_dict, write_half_checkpoint
+    from nuplan_te_planner.training.trainer import with_motion_prior
+
+    converted = with_motion_prior(model, "constant_velocity").eval()
+    path = tmp_path / "cv.pth"
+    torch.save(converted.state_dict(), path)
+    assert architecture_of(read_state_dict(path))["motion_prior"] == "constant_velocity"
+    half = tmp_path / "cv_half.pth"
+    write_half_checkpoint(path, half)
+    for saved in (path, half):
+        loaded = load_gameformer(saved)
+        assert loaded.motion_prior == "constant_velocity"
+    with torch.no_grad():
+        a, _ = converted(inputs)
+        b, _ = load_gameformer(path)(inputs)
+    assert torch.equal(a["level_2_interactions"], b["level_2_interactions"])
+    # GameFormer-Planner's own model (no prior) refuses it rather than misreading its heads
+    with pytest.raises(RuntimeError, match="constant_velocity_prior"):
+        GameFormer().load_state_dict(read_state_dict(path), strict=True)
+    with pytest.raises(ValueError, match="cannot be fine-tuned"):
+        with_motion_prior(converted, "none")

@@ -31,7 +31,13 @@ def test_parameter_names_and_shapes_match_the_listing(reference):
 def test_state_dict_loads_strictly_and_architecture_is_read(reference):
     path, _, _ = reference
     state = read_state_dict(path)
-    assert architecture_of(state) == {"encoder_layers": 3, "decoder_levels": 2, "modalities": 6, "neighbors": 10}
+    assert architecture_of(state) == {
+        "encoder_layers": 3,
+        "decoder_levels": 2,
+        "modalities": 6,
+        "neighbors": 10,
+        "motion_prior": "none",
+    }
     GameFormer(encoder_layers=3, decoder_levels=2).load_state_dict(state, strict=True)
 
 

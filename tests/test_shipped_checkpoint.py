@@ -1,6 +1,6 @@
 """The checkpoint shipped in checkpoints/: what a first run loads. It must load strictly into the float32 model,
 match its sha256, stay small, and be a trained model: on held-out Synth14 frames (a validation seed) its plan beats
-constant velocity."""
+constant velocity, and so do its forecasts of the other agents."""
 
 from __future__ import annotations
 
@@ -40,3 +40,6 @@ def test_the_shipped_model_plans_better_than_constant_velocity_on_held_out_frame
     ours, baseline = evaluate(model, held_out), constant_velocity_metrics(held_out)
     assert ours["planner_ade"] < baseline["planner_ade"]
     assert ours["planner_fde"] < baseline["planner_fde"]
+    # its best of six forecasts of the other agents beat constant velocity's one
+    assert ours["predictor_ade"] < baseline["predictor_ade"]
+    assert ours["predictor_fde"] < baseline["predictor_fde"]

@@ -1,4 +1,4 @@
-# TE planner preset: Synth14 with the shipped checkpoint (thresholds calibrated for it: half of the active neighbours frozen before each level; forecasts hedged by constant velocity; the plan head and the centre lines as candidates, PDM-Hybrid's output; each measured best with this checkpoint: checkpoints/MODEL_CARD.md).
+# TE planner preset: Synth14 with the shipped checkpoint (thresholds calibrated for it: 55% of the active neighbours frozen before each level; forecasts hedged by constant velocity; the plan head and the centre lines as candidates, PDM-Hybrid's output; each measured best with this checkpoint: checkpoints/MODEL_CARD.md).
 # thresholds = [T^0, T^1]: before game level k an agent whose Trajectory Entropy at level k-1 is below T^(k-1) is frozen.
 # Any field can be overridden on the command line, e.g. planner.te_gameformer_synth14.thresholds=[35,30].
 te_gameformer_synth14:
@@ -6,10 +6,10 @@ te_gameformer_synth14:
   _convert_: 'all'
   # A GameFormer-Planner state dict. Unset: the shipped Synth14 checkpoint (not a nuPlan model; logged); random: random weights.
   checkpoint_path: ${oc.env:TE_GAMEFORMER_CHECKPOINT,null}
-  thresholds: [17235.8125, 90208.2344]
+  thresholds: [2959.606, 47484.2891]
   freeze_ego: false                   # keep decoding the ego (its modes condition the plan head; see README)
   entropy_normalization: step         # step (paper, eq. 10) | displacement | final (section 4.4.2 ablation)
-  candidate_sources: [planner_plan, centerline]   # + ego_modes: the paper's candidates (this checkpoint's fail at junctions)
+  candidate_sources: [planner_plan, centerline]   # + ego_modes: the paper's candidates (this checkpoint's lose junction turns)
   forecast_mode: hedged               # the worst of the model's most likely mode and constant velocity (best with this checkpoint) | most_likely | weighted | constant_velocity
   hybrid_horizon_s: 2.0               # PDM-Hybrid's output: the winner to 2 s, then the planner head's plan (null: the winner)
   device: cpu                         # or cuda

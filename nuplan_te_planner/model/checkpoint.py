@@ -25,9 +25,10 @@ logger = logging.getLogger(__name__)
 
 #: The checkpoint shipped with the repository (Synth14 training; not a nuPlan model).
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "synth14_gameformer.pth"
-#: The TE gate calibrated for the shipped checkpoint (``te-planner calibrate``, half of the active neighbours frozen
-#: before each level on the validation seeds; checkpoints/MODEL_CARD.md). The paper's thresholds are for nuPlan models.
-SHIPPED_CHECKPOINT_THRESHOLDS = (17235.8125, 90208.2344)
+#: The TE gate calibrated for the shipped checkpoint (``te-planner calibrate --fractions 0.55 0.55``: 55% of the active
+#: neighbours frozen before each level on the validation seeds; checkpoints/MODEL_CARD.md). The paper's thresholds are
+#: for nuPlan models.
+SHIPPED_CHECKPOINT_THRESHOLDS = (2959.606, 47484.2891)
 #: The checkpoint value that asks for random weights (smoke runs).
 RANDOM_WEIGHTS = "random"
 CHECKPOINT_ENV = "TE_GAMEFORMER_CHECKPOINT"
@@ -131,8 +132,13 @@ def read_state_dict(path: Union[str, os.PathLike], sha256: Optional[str] = None)
     return dict(loaded)
 
 
-def architecture_of(state_dict: Mapping[str, torch.Tensor]) -> Dict[str, int]:
-    """Encoder layers, interaction levels, modes and neighbours that a GameFormer state dict was trained with."""
+#: The buffer that marks a decoder trained with the constant-velocity motion prior (``GameFormer(motion_prior=...)``).
+CONSTANT_VELOCITY_PRIOR_KEY = "decoder.constant_velocity_prior"
+
+
+def architecture_of(state_dict: Mapping[str, torch.Tensor]) -> Dict[str, Union[int, str]]:
+    """Encoder layers, interaction levels, modes, neighbours and motion prior that a GameFormer state dict was
+    trained with (the keyword arguments of :class:`GameFormer` that rebuild it)."""
     layers = {int(m.group(1)) for k in state_dict for m in [_ENCODER_LAYER.match(k)] if m}
     levels = {int(m.group(1)) for k in state_dict for m in [_LEVEL.match(k)] if m}
     try:
@@ -145,6 +151,7 @@ def architecture_of(state_dict: Mapping[str, torch.Tensor]) -> Dict[str, int]:
         "decoder_levels": len(levels),
         "modalities": int(modes),
         "neighbors": int(agents) - 1,
+        "motion_prior": "constant_velocity" if CONSTANT_VELOCITY_PRIOR_KEY in state_dict else "none",
     }
 
 

@@ -16,6 +16,10 @@ Differences from the official implementation, none of which changes a real agent
   padding when its current (x, y, heading, vx, vy) sums to 0, which is exactly the case of a standing ego at the origin
   of its own frame; with no other agent near, every key of the interaction self-attention is then masked and the
   official model returns NaN. ``ego_always_valid=False`` reproduces the official rule.
+
+One option changes the outputs, and is off by default: ``motion_prior="constant_velocity"`` reads the heads' means
+as offsets from each agent's constant-velocity path rather than from its current position (a training choice that
+the checkpoint records; see :class:`Decoder`).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from nuplan_te_planner.model.gate import GateConfig, TrajectoryEntropyGate
 from nuplan_te_planner.model.modules import (
     FUTURE_DT_S,
     FUTURE_STEPS,
+    MOTION_PRIORS,
     AgentEncoder,
     CrossTransformer,
     FutureEncoder,
@@ -38,6 +43,7 @@ from nuplan_te_planner.model.modules import (
     VectorMapEncoder,
     actor_padding,
     segment_padding,
+    trajectory_anchor,
     transformer_encoder_layer,
 )
 
@@ -205,9 +211,12 @@ class InitialPredictionDecoder(nn.Module):
         self.register_buffer("agent", torch.arange(self._agents).long())
 
     def forward(
-        self, current_states: torch.Tensor, encoding: torch.Tensor, mask: torch.Tensor, decode: torch.Tensor
+        self, anchor_xy: torch.Tensor, encoding: torch.Tensor, mask: torch.Tensor, decode: torch.Tensor
     ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Content ``(B, N, M, D)``, trajectories ``(B, N, M, T, 4)``, scores ``(B, N, M)``; zeros where not decoded."""
+        """Content ``(B, N, M, D)``, trajectories ``(B, N, M, T, 4)``, scores ``(B, N, M)``; zeros where not decoded.
+
+        :param anchor_xy: ``(B, N, 1 or T, 2)`` what the predicted means are offsets from (:func:`trajectory_anchor`).
+        """
         n = self._agents
         b, _, d = encoding.shape
         packing = _Packing(decode)
@@ -221,7 +230,7 @@ class InitialPredictionDecoder(nn.Module):
         query = encoding[:, :n, None] + mode_query[None, None] + agent_query[None, :, None]  # (B, N, M, D)
         decoded = _decode_queries(self.query_encoder, packing, packing.gather(query), encoding, mask, False)
         traj, score = self.predictor(decoded)
-        traj = torch.cat([traj[..., :2] + packing.gather(current_states)[:, None, None, :2], traj[..., 2:]], dim=-1)
+        traj = torch.cat([traj[..., :2] + packing.gather(anchor_xy)[:, None], traj[..., 2:]], dim=-1)
         return packing.scatter(content, decoded), packing.scatter(trajectories, traj), packing.scatter(scores, score)
 
 
@@ -238,7 +247,7 @@ class InteractionDecoder(nn.Module):
 
     def forward(
         self,
-        current_states: torch.Tensor,
+        anchor_xy: torch.Tensor,
         multi_futures: torch.Tensor,
         trajectories: torch.Tensor,
         scores: torch.Tensor,
@@ -249,6 +258,7 @@ class InteractionDecoder(nn.Module):
     ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One game level.
 
+        :param anchor_xy: ``(B, N, 1 or T, 2)`` what the predicted means are offsets from (:func:`trajectory_anchor`).
         :param multi_futures: ``(B, N, M, D)`` future encodings of the level k-1 trajectories.
         :param trajectories: ``(B, N, M, T, 4)``, ``scores`` ``(B, N, M)``, ``content`` ``(B, N, M, D)``: level k-1.
         :param decode: ``(B, N)`` agents to decode at this level; the others keep their level k-1 outputs.
@@ -264,7 +274,7 @@ class InteractionDecoder(nn.Module):
         query = packing.gather(content + multi_futures)  # (P, M, D)
         decoded = _decode_queries(self.query_encoder, packing, query, key_value, key_mask, True)
         traj, score = self.decoder(decoded)
-        traj = torch.cat([traj[..., :2] + packing.gather(current_states)[:, None, None, :2], traj[..., 2:]], dim=-1)
+        traj = torch.cat([traj[..., :2] + packing.gather(anchor_xy)[:, None], traj[..., 2:]], dim=-1)
         return packing.scatter(content, decoded), packing.scatter(trajectories, traj), packing.scatter(scores, score)
 
 
@@ -275,14 +285,29 @@ class Decoder(nn.Module):
     (as GameFormer-Planner), plus ``level_{k}_entropy`` ``(B, N)`` (TE of that level's output) and
     ``level_{k}_active`` ``(B, N)`` (decoded at that level). ``agent_valid`` ``(B, N)`` marks real agents and
     ``agent_decodes`` ``(B,)`` counts the agent-decodes that ran, all levels together.
+
+    ``motion_prior="constant_velocity"`` makes every level's means offsets from the agent's constant-velocity path
+    instead of its current position (:func:`~nuplan_te_planner.model.modules.trajectory_anchor`); such a decoder
+    holds a ``constant_velocity_prior`` buffer, so that its state dict says so (and GameFormer-Planner's code refuses
+    it rather than misreading it).
     """
 
     def __init__(
-        self, neighbors: int = 10, modalities: int = 6, levels: int = 3, gate: Optional[GateConfig] = None
+        self,
+        neighbors: int = 10,
+        modalities: int = 6,
+        levels: int = 3,
+        gate: Optional[GateConfig] = None,
+        motion_prior: str = "none",
     ) -> None:
         super().__init__()
+        if motion_prior not in MOTION_PRIORS:
+            raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, not {motion_prior!r}")
         self.levels = levels
         self.modalities = modalities
+        self.motion_prior = motion_prior
+        if motion_prior == "constant_velocity":
+            self.register_buffer("constant_velocity_prior", torch.ones((), dtype=torch.bool))
         future_encoder = FutureEncoder()  # shared by all levels, as in GameFormer-Planner
         self.initial_predictor = InitialPredictionDecoder(modalities, neighbors)
         self.interaction_stage = nn.ModuleList([InteractionDecoder(modalities, future_encoder) for _ in range(levels)])
@@ -292,13 +317,14 @@ class Decoder(nn.Module):
         n = self.initial_predictor._agents
         current_states = encoder_outputs["actors"][:, :n, -1]  # (B, N, 5)
         current_xy = current_states[..., :2]
+        anchor_xy = trajectory_anchor(current_states, self.motion_prior)  # (B, N, 1 or T, 2)
         encoding, mask = encoder_outputs["encoding"], encoder_outputs["mask"]
         valid = ~mask[:, :n]
         valid[:, 0] = True  # the ego is always decoded: its plan is the product
 
         outputs: Tensors = {"agent_valid": valid}
         active = valid
-        content, trajectories, scores = self.initial_predictor(current_states, encoding, mask, active)
+        content, trajectories, scores = self.initial_predictor(anchor_xy, encoding, mask, active)
         decodes = active.sum(dim=1)
         entropy = self.gate.entropy(trajectories, scores, current_xy, valid)
         self._record(outputs, 0, trajectories, scores, entropy, active)
@@ -320,7 +346,7 @@ class Decoder(nn.Module):
                 multi_futures = packing.scatter(multi_futures, encoded)
             stage = self.interaction_stage[k - 1]
             content, trajectories, scores = stage(
-                current_states, multi_futures, trajectories, scores, content, encoding, mask, active
+                anchor_xy, multi_futures, trajectories, scores, content, encoding, mask, active
             )
             decodes = decodes + active.sum(dim=1)
             entropy = self.gate.entropy(trajectories, scores, current_xy, valid)
@@ -404,6 +430,10 @@ class GameFormer(nn.Module):
     ``(decoder_outputs, ego_plan)`` as GameFormer-Planner does; ``decoder_outputs`` holds the extra keys listed in
     :class:`Decoder` and ``plan_controls``, the planner head's raw ``(B, 80, 2)`` (acceleration [m/s^2], curvature
     [1/m]) before the dynamics layer clamps them (for a training penalty on controls beyond the clamp).
+
+    ``motion_prior`` (:data:`~nuplan_te_planner.model.modules.MOTION_PRIORS`): ``"none"`` is GameFormer-Planner's
+    decoder; ``"constant_velocity"`` predicts each agent's modes as offsets from its constant-velocity path (see
+    :class:`Decoder`; the same parameters, another meaning of the heads' outputs, so it is a training choice).
     """
 
     def __init__(
@@ -415,18 +445,24 @@ class GameFormer(nn.Module):
         gate: Optional[GateConfig] = None,
         ego_always_valid: bool = True,
         trim_padding: bool = True,
+        motion_prior: str = "none",
     ) -> None:
         super().__init__()
         #: Cut each batch's trailing padding before the encoder (:func:`trim_padding`; same outputs, less work).
         self.trim_padding = trim_padding
         self.encoder = Encoder(layers=encoder_layers, ego_always_valid=ego_always_valid)
-        self.decoder = Decoder(neighbors, modalities, decoder_levels, gate)
+        self.decoder = Decoder(neighbors, modalities, decoder_levels, gate, motion_prior)
         self.planner = NeuralPlanner()
 
     @property
     def neighbors(self) -> int:
         """Decoded neighbours (the agents after the ego in the decoder's outputs)."""
         return self.decoder.initial_predictor._agents - 1
+
+    @property
+    def motion_prior(self) -> str:
+        """What the decoders' means are offsets from (:data:`~nuplan_te_planner.model.modules.MOTION_PRIORS`)."""
+        return self.decoder.motion_prior
 
     @property
     def gate(self) -> TrajectoryEntropyGate:

@@ -20,6 +20,26 @@ FUTURE_STEPS = 80
 FUTURE_DT_S = 0.1
 #: Map polylines are pooled over segments of this many points.
 MAP_SEGMENT_POINTS = 10
+#: What the decoders' Gaussian means are offsets from (:func:`trajectory_anchor`): ``"none"``, the agent's current
+#: position (GameFormer-Planner), or ``"constant_velocity"``, the agent's constant-velocity path.
+MOTION_PRIORS = ("none", "constant_velocity")
+
+
+def trajectory_anchor(current_states: torch.Tensor, motion_prior: str) -> torch.Tensor:
+    """The positions the decoders' predicted means are offsets from.
+
+    :param current_states: ``(..., >=5)`` current (x, y, heading, vx, vy) [m, rad, m/s] of each agent, ego frame.
+    :param motion_prior: one of :data:`MOTION_PRIORS`.
+    :return: ``(..., 1, 2)`` the current position for ``"none"``; ``(..., 80, 2)`` the positions at 0.1 .. 8 s of an
+        agent that keeps its current velocity for ``"constant_velocity"`` (the constant-velocity baseline).
+    """
+    current_xy = current_states[..., None, :2]
+    if motion_prior == "none":
+        return current_xy
+    if motion_prior != "constant_velocity":
+        raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, not {motion_prior!r}")
+    times_s = torch.arange(1, FUTURE_STEPS + 1, dtype=current_states.dtype, device=current_states.device) * FUTURE_DT_S
+    return current_xy + current_states[..., None, 3:5] * times_s[:, None]
 
 
 def multihead_attention(

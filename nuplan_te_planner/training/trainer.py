@@ -49,6 +49,8 @@ from torch import nn
 from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.model import GameFormer, load_gameformer
+from nuplan_te_planner.model.checkpoint import CONSTANT_VELOCITY_PRIOR_KEY, architecture_of, read_state_dict
+from nuplan_te_planner.model.modules import MOTION_PRIORS
 from nuplan_te_planner.training.distributed import Processes
 from nuplan_te_planner.training.loss import ONE_PROCESS, CountPool, control_excess, gameformer_loss, observed_mask
 from nuplan_te_planner.training.samples import iterate_batches, sample_token_counts
@@ -94,6 +96,9 @@ class TrainConfig:
     validate_every_steps: Optional[int] = None  # a curve.csv row every N steps (validation set needed)
     bucket_batches: int = 0  # batches of similar-size samples, sorted within windows of this many (0: plain order)
     trim_padding: bool = True  # the model cuts each batch's trailing padding (same outputs; False: the padded model)
+    # what the decoders' means are offsets from (MOTION_PRIORS); None: "none" for a fresh model, the --init
+    # checkpoint's own otherwise. "constant_velocity" on a checkpoint without it starts every mode at that path.
+    motion_prior: Optional[str] = None
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -101,6 +106,8 @@ class TrainConfig:
         if self.batch_size < 1 or self.epochs < 1:
             raise ValueError(f"batch_size and epochs must be positive, got {self.batch_size} and {self.epochs}")
         object.__setattr__(self, "lr_milestones", tuple(int(m) for m in self.lr_milestones))
+        if self.motion_prior is not None and self.motion_prior not in MOTION_PRIORS:
+            raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, got {self.motion_prior!r}")
 
 
 @dataclass
@@ -158,6 +165,44 @@ def zero_plan_output(model: GameFormer) -> None:
     with torch.no_grad():
         output_layer.weight.zero_()
         output_layer.bias.zero_()
+
+
+def zero_trajectory_means(model: GameFormer) -> None:
+    """Zero the rows of every level's Gaussian head that give the means (x, y of each step): each mode's means are
+    then its anchor, the constant-velocity path with ``motion_prior="constant_velocity"``. The log-sigma rows, the
+    scores and everything below keep their weights; the zeroed rows learn from the first step on."""
+    heads = [model.decoder.initial_predictor.predictor] + [stage.decoder for stage in model.decoder.interaction_stage]
+    with torch.no_grad():
+        for head in heads:
+            output_layer = head.gaussian[-1]
+            means = output_layer.weight.new_zeros(output_layer.out_features, dtype=torch.bool)
+            means.view(-1, 4)[:, :2] = True  # rows (t, 0) and (t, 1) of the (T, 4) output
+            output_layer.weight[means] = 0.0
+            output_layer.bias[means] = 0.0
+
+
+def with_motion_prior(model: GameFormer, motion_prior: str) -> GameFormer:
+    """``model`` with ``motion_prior``: itself when it has it already; from ``"none"`` to ``"constant_velocity"`` a
+    copy of its weights whose modes start at the constant-velocity path (:func:`zero_trajectory_means`).
+
+    :raises ValueError: for the way back (a constant-velocity model's heads mean nothing without the prior).
+    """
+    if model.motion_prior == motion_prior:
+        return model
+    if model.motion_prior != "none":
+        raise ValueError(f"a {model.motion_prior!r} checkpoint cannot be fine-tuned as {motion_prior!r}")
+    converted = GameFormer(
+        len(model.encoder.fusion_encoder.layers),
+        model.decoder.levels,
+        model.decoder.modalities,
+        model.neighbors,
+        motion_prior=motion_prior,
+    ).to(next(model.parameters()).device)
+    missing, unexpected = converted.load_state_dict(model.state_dict(), strict=False)
+    if unexpected or missing != [CONSTANT_VELOCITY_PRIOR_KEY]:
+        raise ValueError(f"cannot convert the checkpoint: missing {missing}, unexpected {unexpected}")
+    zero_trajectory_means(converted)
+    return converted
 
 
 def set_dropout(model: nn.Module, p: float) -> None:
@@ -523,6 +568,9 @@ def train(
     """
     if len(train_set) == 0:
         raise ValueError("the training set is empty")
+    if config.motion_prior is None:  # the run's own setting from here on (a resumed run rebuilds the model from it)
+        inherited = architecture_of(read_state_dict(init_checkpoint))["motion_prior"] if init_checkpoint else "none"
+        config = replace(config, motion_prior=inherited)
     started = time.perf_counter()
     processes = Processes.from_environment(config.device)
     try:
@@ -547,14 +595,30 @@ def train(
             torch.manual_seed(config.seed)
             if init_checkpoint and not resume:
                 model = load_gameformer(init_checkpoint, device=device)
+                if config.motion_prior is not None and config.motion_prior != model.motion_prior:
+                    logger.warning(
+                        "fine-tuning %s (motion prior %r) with motion prior %r: every mode starts at that path",
+                        init_checkpoint,
+                        model.motion_prior,
+                        config.motion_prior,
+                    )
+                    model = with_motion_prior(model, config.motion_prior)
                 if config.zero_init_plan_output:
                     logger.warning(
                         "zero_init_plan_output is for fresh models: ignored when fine-tuning %s", init_checkpoint
                     )
             else:
-                model = GameFormer(config.encoder_layers, config.decoder_levels, neighbors=config.neighbors).to(device)
-                if config.zero_init_plan_output and not resume:
-                    zero_plan_output(model)
+                model = GameFormer(
+                    config.encoder_layers,
+                    config.decoder_levels,
+                    neighbors=config.neighbors,
+                    motion_prior=config.motion_prior,
+                ).to(device)
+                if not resume:
+                    if config.zero_init_plan_output:
+                        zero_plan_output(model)
+                    if model.motion_prior != "none":
+                        zero_trajectory_means(model)
             if processes.distributed:  # the same initial weights everywhere, then each process its own dropout stream
                 torch.manual_seed(config.seed * 1000 + processes.rank + 1)
             if config.dropout is not None:
