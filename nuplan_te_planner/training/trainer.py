@@ -595,7 +595,7 @@ def train(
             torch.manual_seed(config.seed)
             if init_checkpoint and not resume:
                 model = load_gameformer(init_checkpoint, device=device)
-                if config.motion_prior is not None and config.motion_prior != model.motion_prior:
+                if config.motion_prior != model.motion_prior:  # resolved above: never None here
                     logger.warning(
                         "fine-tuning %s (motion prior %r) with motion prior %r: every mode starts at that path",
                         init_checkpoint,
