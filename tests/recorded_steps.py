@@ -6,7 +6,9 @@ type (seed 0), each step's decision, chosen candidate, candidate totals and retu
 into ``tests/data/recorded_steps.json``. ``tests/test_recorded_steps.py`` replays the same steps and compares.
 The file was recorded with the planner as it was before the step's speed work (caching of the map geometry, the
 per-stage timings), so the test holds that work to the old outputs. It names the checkpoint's sha256: shipping
-another checkpoint changes the outputs, and the record is then made again (with the code unchanged) for it.
+another checkpoint changes the outputs, and the record is then made again (with the code unchanged) for it. A fix
+that is meant to change what the planner does (not speed work) is recorded anew in the same commit, which says so:
+the route path's first lane and the proposals' geometry at junction turns (2026-12-18) were.
 """
 
 from __future__ import annotations

@@ -88,6 +88,12 @@ def centerline_proposals(
         lead_s = np.concatenate([lead_s, np.repeat(stops[None, :], p, axis=0)], axis=1)
         lead_v = np.concatenate([lead_v, np.zeros((p, len(stops)))], axis=1)
 
+    # The proposal's lateral offset [m, left positive] over time: the ego's offset blends into the proposal's.
+    time = np.arange(steps + 1) * dt
+    x = np.clip(time / max(config.offset_settle_s, dt), 0.0, 1.0)
+    blend = 1.0 - (3 * x**2 - 2 * x**3)
+    lateral = offsets[:, None] + (d0 - offsets[:, None]) * blend[None, :]
+
     s = np.full(p, s0)
     v = np.full(p, speed0)
     s_hist = np.empty((p, steps + 1))
@@ -109,14 +115,13 @@ def centerline_proposals(
             interaction = 0.0
         accel = np.clip(a_max * (free - interaction), -config.max_deceleration_mps2, a_max)
         v_next = np.maximum(v + accel * dt, 0.0)
-        s = s + 0.5 * (v + v_next) * dt
+        # The IDM's speed is along the proposal itself: an offset d from a path of curvature k is (1 - d k) times
+        # as long as the path (longer outside a turn), so the route-path arc advances by the distance over that.
+        stretch = 1.0 - 0.5 * (lateral[:, k] + lateral[:, k + 1]) * path.curvature(s)
+        s = s + 0.5 * (v + v_next) * dt / np.clip(stretch, 0.5, 2.0)
         v = v_next
         s_hist[:, k + 1] = s
 
-    time = np.arange(steps + 1) * dt
-    x = np.clip(time / max(config.offset_settle_s, dt), 0.0, 1.0)
-    blend = 1.0 - (3 * x**2 - 2 * x**3)
-    lateral = offsets[:, None] + (d0 - offsets[:, None]) * blend[None, :]
     xy, heading = path.sample(s_hist)
     normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
     xy = xy + lateral[..., None] * normal

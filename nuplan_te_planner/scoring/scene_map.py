@@ -33,7 +33,8 @@ class MapConfig:
     :param successor_gap_m: inferred connectivity: largest gap from one element's end to the next one's start.
     :param successor_heading_rad: inferred connectivity: largest heading change across the junction.
     :param start_lane_heading_rad: the route path starts in a lane whose direction is within this of the ego's.
-    :param start_lane_search_m: how far from the ego a start lane may be when none contains the rear axle.
+    :param start_lane_search_m: how far from the ego's rear axle a start lane's centre line may be when the lane does
+        not contain it.
     :param path_length_m: length of the route path ahead of the ego.
     :param red_light_box_length_m: red lights on the route become a box this long at the connector's entry.
     """
@@ -68,7 +69,10 @@ def _rings_to_polygons(rings: PolylineSet) -> np.ndarray:
 class ReferencePath:
     """A polyline along the route from the ego's lane on (global frame).
 
-    :param xy: ``(P, 2)`` points [m]. :param arc_m: ``(P,)`` arc length [m]. :param heading: ``(P,)`` [rad].
+    :param xy: ``(P, 2)`` points [m]. :param arc_m: ``(P,)`` arc length [m].
+    :param heading: ``(P,)`` the path's direction at each point [rad], unwrapped (no jumps of 2 pi): the bisector of
+        the two segments that meet there (the segment's own at the ends); :meth:`sample` interpolates it along the
+        arc, so that a path offset sideways along the normal is continuous at the vertices of a curve.
     :param lane_index: ``(P,)`` the LaneSet element each point comes from.
     :param speed_limit_mps: ``(P,)`` speed limit there (NaN where unknown).
     :param red_light_stops_m: arc lengths where the path enters a lane connector whose light is red.
@@ -97,14 +101,22 @@ class ReferencePath:
         d = -(points[:, 0] - xy[:, 0]) * np.sin(heading) + (points[:, 1] - xy[:, 1]) * np.cos(heading)
         return s, d
 
+    def curvature(self, s: np.ndarray) -> np.ndarray:
+        """Curvature [1/m, left turn positive] of the interpolated heading at arc lengths ``s`` (0 past the ends)."""
+        ds = np.diff(self.arc_m)
+        kappa = np.diff(self.heading) / np.maximum(ds, 1e-9)
+        s = np.asarray(s, dtype=np.float64)
+        seg = np.clip(np.searchsorted(self.arc_m, s, side="right") - 1, 0, len(kappa) - 1)
+        return np.where((s >= 0.0) & (s <= self.arc_m[-1]), kappa[seg], 0.0)
+
     def sample(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """Points ``(..., 2)`` and headings at arc lengths ``s`` (straight past the end)."""
+        """Points ``(..., 2)`` and headings [rad, unwrapped along the path] at arc lengths ``s`` (straight past the
+        ends)."""
         s = np.asarray(s, dtype=np.float64)
         clamped = np.clip(s, 0.0, self.arc_m[-1])
         x = np.interp(clamped, self.arc_m, self.xy[:, 0])
         y = np.interp(clamped, self.arc_m, self.xy[:, 1])
-        seg = np.clip(np.searchsorted(self.arc_m, clamped, side="right") - 1, 0, len(self.arc_m) - 2)
-        heading = self.heading[seg]
+        heading = np.interp(clamped, self.arc_m, self.heading)
         beyond = s - clamped
         return np.stack([x + beyond * np.cos(heading), y + beyond * np.sin(heading)], -1), heading
 
@@ -373,15 +385,20 @@ class ScoringMap:
 
     # ------------------------------------------------------------------------------------------ route path
     def _start_lane(self, scene: Scene) -> Optional[int]:
+        """The lane the route path starts in, among the lanes that contain the ego's rear axle or whose centre line
+        is within ``start_lane_search_m`` of it and whose direction is within ``start_lane_heading_rad`` of the
+        ego's: a lane on the route before one off it (as PDM-Closed, the path does not leave the route while a
+        route lane is near: an ego that drifts to the outside of a junction turn stays on the turn rather than on
+        the straight connector it overlaps), then a lane that contains the rear axle, then the smallest offset from
+        the centre line."""
         if self.num_lanes == 0:
             return None
         pose = scene.ego.current_pose
         point = pose[None, :2]
-        containing = np.flatnonzero(self.lanes_containing(point)[0])
-        candidates = containing
-        if len(candidates) == 0:
-            dist = self.lanes.centerlines.min_distance_to(pose[:2])
-            candidates = np.flatnonzero(dist <= self.config.start_lane_search_m)
+        containing = self.lanes_containing(point)[0]
+        distance_m = shapely.distance(self.centerline_lines, shapely.Point(pose[0], pose[1]))
+        near = distance_m <= self.config.start_lane_search_m
+        candidates = np.flatnonzero(containing | near)
         if len(candidates) == 0:
             return None
         heading = self.lane_heading_at(np.repeat(point, len(candidates), 0), candidates)
@@ -392,8 +409,7 @@ class ScoringMap:
         s = self.arc_length_on_lanes(np.repeat(point, len(candidates), 0), candidates)
         nearest = shapely.get_coordinates(shapely.line_interpolate_point(self.centerline_lines[candidates], s))
         offset = np.linalg.norm(nearest - point, axis=1)
-        on_route = self.lanes.on_route[candidates]
-        order = np.lexsort((offset, ~on_route))
+        order = np.lexsort((offset, ~containing[candidates], ~self.lanes.on_route[candidates]))
         return int(candidates[order[0]])
 
     def _route_path(self, scene: Scene) -> Optional[ReferencePath]:
@@ -429,8 +445,10 @@ class ScoringMap:
             return None
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
         seg = np.diff(xy, axis=0)
-        heading = np.arctan2(seg[:, 1], seg[:, 0])
-        heading = np.concatenate([heading, heading[-1:]])
+        segment_heading = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+        heading = np.concatenate(
+            [segment_heading[:1], 0.5 * (segment_heading[:-1] + segment_heading[1:]), segment_heading[-1:]]
+        )
         red = []
         for k in range(1, len(chain)):
             lane = chain[k]

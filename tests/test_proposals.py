@@ -1,0 +1,98 @@
+"""The route path and the centre-line proposals through a junction turn (Synth14's starting_left_turn map)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from nuplan_te_planner.scenarios.families import generate
+from nuplan_te_planner.scene import AgentsHistory, Scene
+from nuplan_te_planner.scoring import ProposalConfig, ScoringMap, centerline_proposals, constant_velocity_forecasts
+
+DT = 0.1
+STEPS = 40
+TURN = "xSW_l0"  # the route's left turn at the junction
+STRAIGHT = "xSN_l0"  # the straight connector it overlaps, off the route
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return generate("starting_left_turn", 0)
+
+
+def scene_at(scenario, pose, speed_mps: float) -> Scene:
+    """The scenario's map and route around an ego standing in for the expert at ``pose`` (rear axle, global) and
+    ``speed_mps``, with no other agents."""
+    expert = scenario.expert_history(scenario.start_step)
+    steps = len(expert.time_s)
+    ego = replace(
+        expert,
+        pose=np.repeat(np.asarray(pose, dtype=np.float64)[None], steps, axis=0),
+        velocity_body=np.repeat(np.array([[speed_mps, 0.0]]), steps, axis=0),
+        acceleration_body=np.zeros((steps, 2)),
+        steering_angle=np.zeros(steps),
+    )
+    return scenario.scene(scenario.start_step, ego=ego, agents=AgentsHistory.empty(steps))
+
+
+def lane_ids(scene: Scene, indices) -> list:
+    return [scene.map.lanes.ids[int(i)] for i in np.atleast_1d(indices)]
+
+
+def test_route_path_stays_on_the_turn_where_the_ego_drifts_onto_the_straight_connector(scenario):
+    # the rear axle has drifted to the outside of the left turn: only the straight connector (and the crossing
+    # connectors) contain it; the turn's centre line is within 2 m
+    pose = np.array([-115.5, 3.6, 1.85])
+    scene = scene_at(scenario, pose, 4.4)
+    scoring_map = ScoringMap(scene)
+    containing = lane_ids(scene, np.flatnonzero(scoring_map.lanes_containing(pose[None, :2])[0]))
+    assert STRAIGHT in containing and TURN not in containing
+    path = scoring_map.route_path
+    assert lane_ids(scene, path.lane_index[0]) == [TURN]
+    ahead = path.lane_index[path.arc_m < 40.0]
+    assert scene.map.lanes.on_route[ahead].all(), lane_ids(scene, np.unique(ahead))
+
+
+def test_route_path_keeps_a_lane_that_contains_the_ego_when_none_on_the_route_is_near(scenario):
+    # on the road straight ahead past the junction, far from the turn: the ego has left the route for good
+    pose = np.array([-115.1, 20.0, np.pi / 2])
+    scene = scene_at(scenario, pose, 5.0)
+    scoring_map = ScoringMap(scene)
+    path = scoring_map.route_path
+    containing = np.flatnonzero(scoring_map.lanes_containing(pose[None, :2])[0])
+    assert path.lane_index[0] in containing
+    assert not scene.map.lanes.on_route[path.lane_index[0]]
+
+
+def test_route_path_headings_are_continuous_along_a_turn(scenario):
+    scene = scene_at(scenario, (-115.1, -5.0, np.pi / 2), 5.0)
+    path = ScoringMap(scene).route_path
+    s = np.linspace(0.0, 60.0, 1201)  # 5 cm apart
+    _, heading = path.sample(s)
+    assert np.abs(np.diff(heading)).max() < 0.02  # rad per 5 cm: no jump at the polyline's vertices
+    assert heading[-1] - heading[0] == pytest.approx(np.pi / 2, abs=0.1)  # a left turn, unwrapped
+    assert path.curvature(s).max() > 0.02  # left-positive curvature on the turn
+
+
+@pytest.mark.parametrize("ego_offset_m", [-1.5, 0.0, 1.0])
+def test_proposals_at_the_speed_limit_keep_it_around_the_turn(scenario, ego_offset_m):
+    """At the speed limit with no leader the IDM keeps the speed: each proposal, offset sideways from the turn's
+    centre line, must cover ``speed x dt`` per step, inside and outside the turn, without jumps at vertices."""
+    on_turn = scene_at(scenario, (-115.1, -5.0, np.pi / 2), 5.0)
+    path = ScoringMap(on_turn).route_path
+    s_turn = float(path.arc_m[np.flatnonzero(np.array(lane_ids(on_turn, path.lane_index)) == TURN)[3]])
+    xy, heading = path.sample(np.array([s_turn]))
+    xy = xy[0] + ego_offset_m * np.array([-np.sin(heading[0]), np.cos(heading[0])])
+    limit = float(np.interp(s_turn, path.arc_m, path.speed_limit_mps))
+    scene = scene_at(scenario, (xy[0], xy[1], heading[0]), limit)
+    scoring_map = ScoringMap(scene)
+    forecasts = constant_velocity_forecasts(scene, STEPS, DT)
+    config = ProposalConfig()
+    proposals = centerline_proposals(scene, scoring_map, forecasts, STEPS, DT, config)
+    at_limit = np.flatnonzero(np.tile(np.asarray(config.speed_fractions), len(config.lateral_offsets_m)) == 1.0)
+    step_m = np.linalg.norm(np.diff(proposals[at_limit, :, :2], axis=1), axis=-1)  # (offsets, STEPS)
+    # the lateral blend into the proposal's offset adds at most ~1 m/s across; the rest is along the proposal
+    np.testing.assert_allclose(step_m / DT, limit, rtol=0.03)
+    assert np.abs(np.diff(step_m, axis=1)).max() / DT < 0.1 * limit
