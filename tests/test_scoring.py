@@ -182,6 +182,30 @@ def test_hedged_forecasts_are_the_most_likely_mode_and_constant_velocity():
     assert hedged.from_model.tolist() == [True, False]
 
 
+def test_model_forecasts_never_roll_a_vehicle_back_but_let_a_pedestrian_walk_back():
+    # a standing car 12 m ahead and a pedestrian beside the road; the model predicts both creeping 1 m forward over
+    # 1.5 s and then 1.5 m back (the drift of a learned model on standing agents)
+    scene = make_scene(
+        ego_speed_mps=4.0,
+        agents=[AgentSpec(12.0, 0.0, 0.0, 0.0), AgentSpec(8.0, 6.0, 0.0, 0.0, AgentType.PEDESTRIAN, 0.5, 0.5)],
+    )
+    steps = 40
+    t = np.arange(1, 81) * DT
+    drift = np.where(t <= 1.5, t / 1.5, 1.0 - 1.5 * np.clip((t - 1.5) / 2.5, 0.0, 1.0))  # [m] along +x
+    local = np.zeros((2, 6, 80, 2))
+    local[0, :, :, 0] = 12.0 + drift
+    local[1, :, :, 0] = 8.0 + drift
+    local[1, :, :, 1] = 6.0
+    logits = np.zeros((2, 6))
+    forecasts = model_forecasts(scene, np.array([0, 1]), local, logits, "most_likely", steps, DT)
+    car, pedestrian = forecasts.pose[0, 0], forecasts.pose[1, 0]
+    assert np.all(np.diff(car[:, 0]) >= 0.0)  # the car waits where it stopped
+    assert car[-1, 0] == pytest.approx(13.0, abs=1e-9)
+    np.testing.assert_allclose(car[:, 2], 0.0)  # and keeps its heading
+    assert pedestrian[-1, 0] == pytest.approx(8.0 + drift[steps - 1])  # the pedestrian walks back
+    assert forecasts.speed_mps[0, 0, 16:].max() == pytest.approx(0.0)
+
+
 def test_map_cache_shares_geometry_between_steps_with_the_same_map_and_rebuilds_on_any_change():
     import dataclasses
 

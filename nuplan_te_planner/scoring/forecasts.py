@@ -11,7 +11,8 @@ Four sources (:data:`FORECAST_MODES`):
   predicts and against what PDM-Closed assumes. For a model whose predictions are not yet to be trusted alone.
 
 Agents the model does not predict (neighbour rows beyond its ``neighbors`` setting, agents the feature builder
-skipped) move at constant velocity; static objects stay where they are.
+skipped) move at constant velocity; static objects stay where they are. A predicted vehicle or cyclist never
+reverses (:func:`without_reversing`): a step of its predicted path that points backwards is taken out.
 """
 
 from __future__ import annotations
@@ -90,6 +91,23 @@ def headings_from_positions(xy: np.ndarray, initial_heading: np.ndarray, min_ste
     return np.take_along_axis(heading, index, axis=-1)
 
 
+def without_reversing(xy: np.ndarray, initial_heading: np.ndarray, min_step_m: float = 0.05) -> np.ndarray:
+    """Position sequences ``(..., T + 1, 2)`` with every step that points backwards (more than 90 deg from the
+    direction of the last step of at least ``min_step_m``, at first ``initial_heading``) taken out: the agent waits
+    instead and the later steps follow from where it is. A vehicle's predicted future never reverses (a learned
+    model's drift on a standing car would otherwise roll it back into whoever waits behind it)."""
+    out = np.array(xy, dtype=np.float64, copy=True)
+    direction = np.stack([np.cos(initial_heading), np.sin(initial_heading)], -1)
+    for k in range(1, out.shape[-2]):
+        step = xy[..., k, :] - xy[..., k - 1, :]
+        forward = (step * direction).sum(-1) >= 0.0
+        out[..., k, :] = out[..., k - 1, :] + np.where(forward[..., None], step, 0.0)
+        length = np.linalg.norm(step, axis=-1)
+        moving = forward & (length >= min_step_m)
+        direction = np.where(moving[..., None], step / np.maximum(length, 1e-12)[..., None], direction)
+    return out
+
+
 def _speeds(xy: np.ndarray, current_speed: np.ndarray, dt: float) -> np.ndarray:
     step = np.linalg.norm(np.diff(xy, axis=-2), axis=-1) / dt
     return np.concatenate([np.asarray(current_speed, dtype=np.float64)[..., None], step], axis=-1)
@@ -164,6 +182,9 @@ def model_forecasts(
     )
     now = base.pose[slots, 0, 0]  # (P, 3)
     xy = np.concatenate([np.repeat(now[:, None, None, :2], num_modes, axis=1), world], axis=2)  # (P, M, T+1, 2)
+    drives = np.isin(base.agent_type[slots], (AgentType.VEHICLE, AgentType.BICYCLE))
+    if drives.any():
+        xy[drives] = without_reversing(xy[drives], np.repeat(now[drives, None, 2], num_modes, axis=1))
     heading = headings_from_positions(xy, np.repeat(now[:, None, 2], num_modes, axis=1))
     speed = _speeds(xy, np.repeat(base.speed_mps[slots, 0, :1], num_modes, axis=1), dt)
     logits = np.asarray(mode_logits[rows], dtype=np.float64)
