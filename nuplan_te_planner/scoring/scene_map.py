@@ -101,10 +101,14 @@ class ReferencePath:
         d = -(points[:, 0] - xy[:, 0]) * np.sin(heading) + (points[:, 1] - xy[:, 1]) * np.cos(heading)
         return s, d
 
+    @cached_property
+    def segment_curvature(self) -> np.ndarray:
+        """``(P - 1,)`` curvature [1/m, left turn positive] of the interpolated heading on each segment."""
+        return np.diff(self.heading) / np.maximum(np.diff(self.arc_m), 1e-9)
+
     def curvature(self, s: np.ndarray) -> np.ndarray:
         """Curvature [1/m, left turn positive] of the interpolated heading at arc lengths ``s`` (0 past the ends)."""
-        ds = np.diff(self.arc_m)
-        kappa = np.diff(self.heading) / np.maximum(ds, 1e-9)
+        kappa = self.segment_curvature
         s = np.asarray(s, dtype=np.float64)
         seg = np.clip(np.searchsorted(self.arc_m, s, side="right") - 1, 0, len(kappa) - 1)
         return np.where((s >= 0.0) & (s <= self.arc_m[-1]), kappa[seg], 0.0)
