@@ -31,6 +31,7 @@ import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from nuplan_te_planner.angles import principal_value
+from nuplan_te_planner.arrays import clamp
 from nuplan_te_planner.control.vehicle import PACIFICA, VehicleParameters
 
 
@@ -203,21 +204,44 @@ def _horizon_sums(n: int) -> Tuple[float, ...]:
 
 
 @lru_cache(maxsize=8)
-def _after_coefficients(n: int) -> Tuple[np.ndarray, np.ndarray]:
-    """``sum_{k>j} a_k = alpha * c1_j + beta * c2_j`` for ``a_k = alpha + beta k``."""
+def _lateral_coefficients(n: int, dt: float, wheel_base_m: float) -> np.ndarray:
+    """``(5, 4)``: the lateral model's horizon sums as polynomials in (alpha^2, alpha beta, beta^2, alpha, beta),
+    columns ``sum_a``, ``a_times_b_before``, ``gain_e``, ``gain_psi`` (see :func:`_lateral_command`)."""
+    s0, s1, s2, st1, skt1, st2, skt2 = _horizon_sums(n)
+    inv_l = 1.0 / wheel_base_m
+    coefficients = np.array(
+        [
+            [0.0, inv_l * s1, dt * inv_l * st1, 0.0],
+            [0.0, inv_l * (st1 + s2), dt * inv_l * (skt1 + st2), 0.0],
+            [0.0, inv_l * skt1, dt * inv_l * skt2, 0.0],
+            [s0, 0.0, 0.0, dt * inv_l * s1],
+            [s1, 0.0, 0.0, dt * inv_l * s2],
+        ]
+    )
+    coefficients.setflags(write=False)
+    return coefficients
+
+
+@lru_cache(maxsize=8)
+def _curvature_weights(n: int) -> np.ndarray:
+    """``(N, 5)`` weights ``w`` of the curvature moments ``sum_k kappa_k w_k``: 1, k, c1_k, c2_k + k c1_k, k c2_k
+    with ``c1_k = n - 1 - k`` and ``c2_k = sum_{j>k} j`` (so that ``sum_{j>k} (alpha + beta j) = alpha c1_k +
+    beta c2_k``)."""
     k = np.arange(n, dtype=np.float64)
     c1 = n - 1 - k
     c2 = k.sum() - np.cumsum(k)
-    c1.setflags(write=False)
-    c2.setflags(write=False)
-    return c1, c2
+    weights = np.stack([np.ones(n), k, c1, c2 + k * c1, k * c2], axis=1)
+    weights.setflags(write=False)
+    return weights
 
 
 def _lateral_command(
-    lateral_state: np.ndarray,
+    lateral_error: np.ndarray,
+    heading_error: np.ndarray,
+    steering: np.ndarray,
     velocity0: np.ndarray,
     acceleration_cmd: np.ndarray,
-    curvature_window: np.ndarray,
+    curvature_moments: np.ndarray,
     config: LQRConfig,
     wheel_base_m: float,
 ) -> np.ndarray:
@@ -225,30 +249,28 @@ def _lateral_command(
 
     nuPlan multiplies N per-step matrices; per step k the model is e' = e + a_k psi, psi' = psi + b_k delta + h_k,
     delta' = delta + dt u with a_k = v_k dt, b_k = a_k / L, h_k = -a_k kappa_k and v_k = v_0 + accel dt k, so
-    a_k = alpha + beta k is linear in k and every sum but the curvature term has a closed form.
+    a_k = alpha + beta k is linear in k: every sum is a polynomial in alpha and beta, with the horizon sums
+    (:func:`_lateral_coefficients`) and, for the curvature terms, the ``(C, 5)`` curvature moments of the window
+    (:func:`_curvature_weights`) as coefficients.
     """
     dt = config.discretization_time_s
     n = config.tracking_horizon
-    s0, s1, s2, st1, skt1, st2, skt2 = _horizon_sums(n)
-    c1, c2 = _after_coefficients(n)
-    inv_l = 1.0 / wheel_base_m
     alpha = velocity0 * dt
     beta = acceleration_cmd * dt * dt
-    e0, psi0, delta0 = lateral_state[:, 0], lateral_state[:, 1], lateral_state[:, 2]
-    a = alpha[:, None] + beta[:, None] * np.arange(n)
-    h = -a * curvature_window  # (C, N)
-    sum_a = alpha * s0 + beta * s1
-    a_times_b_before = inv_l * (alpha * alpha * s1 + alpha * beta * (st1 + s2) + beta * beta * skt1)
-    a_times_h_before = np.sum(h * (alpha[:, None] * c1 + beta[:, None] * c2), axis=1)
-    free_e = e0 + psi0 * sum_a + delta0 * a_times_b_before + a_times_h_before
-    free_psi = principal_value(psi0 + delta0 * sum_a * inv_l + h.sum(axis=1))
-    free_delta = principal_value(delta0)
-    gain_e = dt * inv_l * (alpha * alpha * st1 + alpha * beta * (skt1 + st2) + beta * beta * skt2)
-    gain_psi = dt * inv_l * (alpha * s1 + beta * s2)
+    quadratic = np.stack([alpha * alpha, alpha * beta, beta * beta], axis=1)  # (C, 3)
+    sum_a, a_times_b_before, gain_e, gain_psi = (
+        np.concatenate([quadratic, alpha[:, None], beta[:, None]], axis=1) @ _lateral_coefficients(n, dt, wheel_base_m)
+    ).T
+    # sum_k h_k = -sum_k a_k kappa_k and sum_k h_k sum_{j>k} a_j, from the curvature moments
+    h_sum = -(alpha * curvature_moments[:, 0] + beta * curvature_moments[:, 1])
+    a_times_h_before = -np.einsum("cj,cj->c", quadratic, curvature_moments[:, 2:])
+    free_e = lateral_error + heading_error * sum_a + steering * a_times_b_before + a_times_h_before
+    free_psi = principal_value(heading_error + steering * sum_a * (1.0 / wheel_base_m) + h_sum)
+    free_delta = principal_value(steering)
     gain_delta = n * dt
     q_e, q_psi, q_delta = config.q_lateral
     numerator = q_e * gain_e * free_e + q_psi * gain_psi * free_psi + q_delta * gain_delta * free_delta
-    denominator = q_e * gain_e**2 + q_psi * gain_psi**2 + q_delta * gain_delta**2 + config.r_lateral
+    denominator = q_e * gain_e**2 + q_psi * gain_psi**2 + (q_delta * gain_delta**2 + config.r_lateral)
     return -numerator / denominator
 
 
@@ -283,51 +305,52 @@ def simulate_tracking(
     steer = np.full(c, float(initial_state.steering_angle_rad))
     yaw_rate = np.full(c, float(initial_state.yaw_rate_rps))
 
-    out = np.empty((7, c, steps + 1))
-    out[:, :, 0] = np.stack([x, y, heading, speed, accel, steer, yaw_rate])
-    yaw_accel = np.zeros((c, steps + 1))
+    out = np.empty((7, steps + 1, c))  # x, y, heading, speed, acceleration, steering, yaw rate per step
+    out[:, 0] = np.array([x, y, heading, speed, accel, steer, yaw_rate])
+    yaw_accel = np.zeros((steps + 1, c))
     window = np.arange(horizon)
     accel_gain = dt / (dt + bicycle.accel_time_constant_s)
     steer_gain = dt / (dt + bicycle.steering_angle_time_constant_s)
+    max_steer = bicycle.max_steering_angle_rad
     # Everything the loop reads from the reference, gathered once for all steps (the same values, fewer calls).
     ref_index = np.minimum(np.arange(steps), reference.shape[1] - 1)
     ref_x, ref_y, ref_heading = (np.ascontiguousarray(reference[:, ref_index, j].T) for j in range(3))  # (H, C)
     ref_sin, ref_cos = np.sin(ref_heading), np.cos(ref_heading)
     reference_speeds = np.ascontiguousarray(velocity_profile[:, np.minimum(np.arange(steps) + horizon, last)].T)
     windows = np.minimum(np.arange(steps)[:, None] + window[None, :], last)  # (H, N)
-    curvature_windows = np.ascontiguousarray(np.transpose(curvature_profile[:, windows], (1, 0, 2)))  # (H, C, N)
+    curvature_windows = np.transpose(curvature_profile[:, windows], (1, 0, 2))  # (H, C, N)
+    curvature_moments = curvature_windows @ _curvature_weights(horizon)  # (H, C, 5)
     b_long = horizon * dt
+    long_gain = b_long * lqr.q_longitudinal
+    long_denominator = b_long * b_long * lqr.q_longitudinal + lqr.r_longitudinal
+    stop_speed = lqr.stopping_velocity_mps
     for i in range(steps):
-        dx, dy = x - ref_x[i], y - ref_y[i]
-        lateral_error = -dx * ref_sin[i] + dy * ref_cos[i]
-        heading_error = principal_value(heading - ref_heading[i])
         reference_speed = reference_speeds[i]
-        curvature_window = curvature_windows[i]
-
-        accel_cmd = -(b_long * lqr.q_longitudinal * (speed - reference_speed)) / (
-            b_long * b_long * lqr.q_longitudinal + lqr.r_longitudinal
-        )
+        lateral_error = (y - ref_y[i]) * ref_cos[i] - (x - ref_x[i]) * ref_sin[i]
+        heading_error = principal_value(heading - ref_heading[i])
+        accel_cmd = -(long_gain * (speed - reference_speed)) / long_denominator
         steer_rate_cmd = _lateral_command(
-            np.stack([lateral_error, heading_error, steer], axis=1), speed, accel_cmd, curvature_window, lqr, wheel_base
+            lateral_error, heading_error, steer, speed, accel_cmd, curvature_moments[i], lqr, wheel_base
         )
-        stopping = (reference_speed <= lqr.stopping_velocity_mps) & (speed <= lqr.stopping_velocity_mps)
-        accel_cmd = np.where(stopping, -lqr.stopping_proportional_gain * (speed - reference_speed), accel_cmd)
-        steer_rate_cmd = np.where(stopping, 0.0, steer_rate_cmd)
+        stopping = (reference_speed <= stop_speed) & (speed <= stop_speed)
+        if stopping.any():
+            accel_cmd = np.where(stopping, -lqr.stopping_proportional_gain * (speed - reference_speed), accel_cmd)
+            steer_rate_cmd = np.where(stopping, 0.0, steer_rate_cmd)
 
         # Kinematic bicycle: first-order lags, then Euler integration from the old pose, speed and steering angle.
         new_accel = accel + accel_gain * (accel_cmd - accel)
-        new_steer_target = steer + steer_gain * (dt * steer_rate_cmd)
-        steer_rate = (new_steer_target - steer) / dt
+        steer_rate = (steer + steer_gain * (dt * steer_rate_cmd) - steer) / dt
         x = x + speed * np.cos(heading) * dt
         y = y + speed * np.sin(heading) * dt
         heading = principal_value(heading + speed * np.tan(steer) / wheel_base * dt)
         speed = speed + new_accel * dt
-        steer = np.clip(steer + steer_rate * dt, -bicycle.max_steering_angle_rad, bicycle.max_steering_angle_rad)
+        steer = clamp(steer + steer_rate * dt, -max_steer, max_steer)
         new_yaw_rate = speed * np.tan(steer) / wheel_base
-        yaw_accel[:, i + 1] = (new_yaw_rate - yaw_rate) / dt
+        yaw_accel[i + 1] = (new_yaw_rate - yaw_rate) / dt
         yaw_rate = new_yaw_rate
         accel = new_accel
-        out[:, :, i + 1] = np.stack([x, y, heading, speed, accel, steer, yaw_rate])
+        out[:, i + 1] = x, y, heading, speed, accel, steer, yaw_rate
+    out = out.transpose(0, 2, 1)  # (7, C, H + 1)
 
     return Rollout(
         time_s=np.arange(steps + 1) * dt,
@@ -336,5 +359,5 @@ def simulate_tracking(
         acceleration_mps2=out[4],
         steering_angle_rad=out[5],
         yaw_rate_rps=out[6],
-        yaw_acceleration_rps2=yaw_accel,
+        yaw_acceleration_rps2=np.ascontiguousarray(yaw_accel.T),
     )

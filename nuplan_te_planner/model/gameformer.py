@@ -326,7 +326,7 @@ class Decoder(nn.Module):
         active = valid
         content, trajectories, scores = self.initial_predictor(anchor_xy, encoding, mask, active)
         decodes = active.sum(dim=1)
-        entropy = self.gate.entropy(trajectories, scores, current_xy, valid)
+        entropy = self._updated_entropy(current_xy.new_zeros(valid.shape), trajectories, scores, current_xy, active)
         self._record(outputs, 0, trajectories, scores, entropy, active)
 
         shared_future_encoder = self.interaction_stage[0].future_encoder if self.levels else None
@@ -349,11 +349,30 @@ class Decoder(nn.Module):
                 anchor_xy, multi_futures, trajectories, scores, content, encoding, mask, active
             )
             decodes = decodes + active.sum(dim=1)
-            entropy = self.gate.entropy(trajectories, scores, current_xy, valid)
+            entropy = self._updated_entropy(entropy, trajectories, scores, current_xy, active)
             self._record(outputs, k, trajectories, scores, entropy, active)
             encoded_last = active
         outputs["agent_decodes"] = decodes
         return outputs, content[:, 0]
+
+    def _updated_entropy(
+        self,
+        entropy: torch.Tensor,
+        trajectories: torch.Tensor,
+        scores: torch.Tensor,
+        current_xy: torch.Tensor,
+        decoded: torch.Tensor,
+    ) -> torch.Tensor:
+        """``(B, N)`` TE of a level's outputs: recomputed for the agents decoded at that level, ``entropy`` (the
+        previous level's, zeros before level 0) for the others. A frozen agent's outputs are carried, hence its TE;
+        padding agents, never decoded, keep 0."""
+        packing = _Packing(decoded)
+        if packing.count == 0:
+            return entropy
+        fresh = self.gate.entropy(
+            packing.gather(trajectories), packing.gather(scores), packing.gather(current_xy), None
+        )
+        return packing.scatter(entropy, fresh)
 
     @staticmethod
     def _record(

@@ -77,9 +77,14 @@ class TrajectoryEntropyGate:
         self.config = config
 
     def entropy(
-        self, trajectories: torch.Tensor, scores: torch.Tensor, current_xy: torch.Tensor, agent_mask: torch.Tensor
+        self,
+        trajectories: torch.Tensor,
+        scores: torch.Tensor,
+        current_xy: torch.Tensor,
+        agent_mask: Optional[torch.Tensor] = None,
     ) -> torch.Tensor:
-        """TE ``(B, N)`` of one level's ``(B, N, M, T, >=2)`` trajectories and ``(B, N, M)`` score logits."""
+        """TE ``(...)`` of ``(..., M, T, >=2)`` trajectories and ``(..., M)`` score logits (one level's ``(B, N)``
+        agents, or the packed agents a level decoded); ``agent_mask`` (None: all real) gives padding 0."""
         return trajectory_entropy(
             trajectories,
             scores,

@@ -14,6 +14,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from nuplan_te_planner.arrays import clamp
 from nuplan_te_planner.control import PACIFICA, VehicleParameters
 from nuplan_te_planner.scene import Scene
 from nuplan_te_planner.scoring.forecasts import AgentForecasts, headings_from_positions
@@ -90,37 +91,45 @@ def centerline_proposals(
 
     # The proposal's lateral offset [m, left positive] over time: the ego's offset blends into the proposal's.
     time = np.arange(steps + 1) * dt
-    x = np.clip(time / max(config.offset_settle_s, dt), 0.0, 1.0)
+    x = clamp(time / max(config.offset_settle_s, dt), 0.0, 1.0)
     blend = 1.0 - (3 * x**2 - 2 * x**3)
     lateral = offsets[:, None] + (d0 - offsets[:, None]) * blend[None, :]
+    # The IDM's speed is along the proposal itself: an offset d from a path of curvature k is (1 - d k) times as long
+    # as the path (longer outside a turn), so the route-path arc advances by the distance over that; d of each step.
+    step_lateral = (0.5 * (lateral[:, :-1] + lateral[:, 1:])).T  # (steps, P)
 
+    # Everything of the leaders that does not depend on the ego's state, for all steps at once: the nearest leader
+    # of a proposal is the one with the smallest position (its gap is position - the proposal's front).
+    if lead_s.shape[1]:
+        position = lead_s[None] + lead_v[None] * (np.arange(steps) * dt)[:, None, None]  # (steps, P, L)
+        nearest = np.argmin(position, axis=2)[..., None]
+        nearest_s = np.take_along_axis(position, nearest, axis=2)[..., 0]  # (steps, P)
+        nearest_v = np.take_along_axis(np.broadcast_to(lead_v, position.shape), nearest, axis=2)[..., 0]
+        has_leader = np.isfinite(nearest_s)
+
+    speed_scale = np.maximum(targets, 0.1)
+    a_max, b = config.max_acceleration_mps2, config.comfortable_deceleration_mps2
+    braking_scale = 2.0 * np.sqrt(a_max * b)
     s = np.full(p, s0)
     v = np.full(p, speed0)
-    s_hist = np.empty((p, steps + 1))
-    s_hist[:, 0] = s
-    a_max, b = config.max_acceleration_mps2, config.comfortable_deceleration_mps2
+    s_hist = np.empty((steps + 1, p))
+    s_hist[0] = s
     for k in range(steps):
-        t = k * dt
-        free = 1.0 - (v / np.maximum(targets, 0.1)) ** config.acceleration_exponent
+        free = 1.0 - (v / speed_scale) ** config.acceleration_exponent
         if lead_s.shape[1]:
-            position = lead_s + lead_v * t
-            gap = position - (s + vehicle.front_length_m)[:, None]
-            nearest = np.argmin(gap, axis=1)
-            rows = np.arange(p)
-            g = np.maximum(gap[rows, nearest], 0.1)
-            dv = v - lead_v[rows, nearest]
-            desired = config.min_gap_m + v * config.time_headway_s + v * dv / (2.0 * np.sqrt(a_max * b))
-            interaction = np.where(np.isfinite(gap[rows, nearest]), (np.maximum(desired, 0.0) / g) ** 2, 0.0)
+            gap = nearest_s[k] - (s + vehicle.front_length_m)
+            g = np.maximum(gap, 0.1)
+            desired = config.min_gap_m + v * config.time_headway_s + v * (v - nearest_v[k]) / braking_scale
+            interaction = np.where(has_leader[k], (np.maximum(desired, 0.0) / g) ** 2, 0.0)
         else:
             interaction = 0.0
-        accel = np.clip(a_max * (free - interaction), -config.max_deceleration_mps2, a_max)
+        accel = clamp(a_max * (free - interaction), -config.max_deceleration_mps2, a_max)
         v_next = np.maximum(v + accel * dt, 0.0)
-        # The IDM's speed is along the proposal itself: an offset d from a path of curvature k is (1 - d k) times
-        # as long as the path (longer outside a turn), so the route-path arc advances by the distance over that.
-        stretch = 1.0 - 0.5 * (lateral[:, k] + lateral[:, k + 1]) * path.curvature(s)
-        s = s + 0.5 * (v + v_next) * dt / np.clip(stretch, 0.5, 2.0)
+        stretch = 1.0 - step_lateral[k] * path.curvature(s)
+        s = s + 0.5 * (v + v_next) * dt / clamp(stretch, 0.5, 2.0)
         v = v_next
-        s_hist[:, k + 1] = s
+        s_hist[k + 1] = s
+    s_hist = s_hist.T
 
     xy, heading = path.sample(s_hist)
     normal = np.stack([-np.sin(heading), np.cos(heading)], -1)

@@ -19,6 +19,7 @@ import numpy as np
 import shapely
 
 from nuplan_te_planner.angles import principal_value
+from nuplan_te_planner.arrays import clamp
 from nuplan_te_planner.scene import MapContext, PolylineSet, Scene, TrafficLightStatus
 from nuplan_te_planner.scoring.geometry import box_corners
 
@@ -106,18 +107,26 @@ class ReferencePath:
         """``(P - 1,)`` curvature [1/m, left turn positive] of the interpolated heading on each segment."""
         return np.diff(self.heading) / np.maximum(np.diff(self.arc_m), 1e-9)
 
+    @cached_property
+    def _curvature_lookup(self) -> Tuple[np.ndarray, np.ndarray]:
+        """Breaks and values for :meth:`curvature` as one ``searchsorted`` (it runs at every IDM step): the arc
+        lengths plus one just past the end, and 0, the segments' curvatures, the last one again (at the end point
+        itself) and 0 (past the end)."""
+        kappa = self.segment_curvature
+        breaks = np.append(self.arc_m, np.nextafter(self.arc_m[-1], np.inf))
+        values = np.concatenate([[0.0], kappa, kappa[-1:], [0.0]])
+        return breaks, values
+
     def curvature(self, s: np.ndarray) -> np.ndarray:
         """Curvature [1/m, left turn positive] of the interpolated heading at arc lengths ``s`` (0 past the ends)."""
-        kappa = self.segment_curvature
-        s = np.asarray(s, dtype=np.float64)
-        seg = np.clip(np.searchsorted(self.arc_m, s, side="right") - 1, 0, len(kappa) - 1)
-        return np.where((s >= 0.0) & (s <= self.arc_m[-1]), kappa[seg], 0.0)
+        breaks, values = self._curvature_lookup
+        return values[np.searchsorted(breaks, s, side="right")]
 
     def sample(self, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """Points ``(..., 2)`` and headings [rad, unwrapped along the path] at arc lengths ``s`` (straight past the
         ends)."""
         s = np.asarray(s, dtype=np.float64)
-        clamped = np.clip(s, 0.0, self.arc_m[-1])
+        clamped = clamp(s, 0.0, self.arc_m[-1])
         x = np.interp(clamped, self.arc_m, self.xy[:, 0])
         y = np.interp(clamped, self.arc_m, self.xy[:, 1])
         heading = np.interp(clamped, self.arc_m, self.heading)
@@ -364,7 +373,7 @@ class ScoringMap:
         seg = np.diff(line, axis=1)
         valid = np.arange(seg.shape[1])[None, :] < (self.centerline_counts[lanes][:, None] - 1)
         rel = points[:, None, :] - line[:, :-1]
-        frac = np.clip((rel * seg).sum(-1) / np.maximum((seg**2).sum(-1), 1e-12), 0, 1)
+        frac = clamp((rel * seg).sum(-1) / np.maximum((seg**2).sum(-1), 1e-12), 0.0, 1.0)
         dist2 = np.where(valid, ((rel - frac[..., None] * seg) ** 2).sum(-1), np.inf)
         best = np.argmin(dist2, axis=1)
         chosen = seg[np.arange(len(points)), best]
