@@ -96,16 +96,18 @@ def without_reversing(xy: np.ndarray, initial_heading: np.ndarray, min_step_m: f
     direction of the last step of at least ``min_step_m``, at first ``initial_heading``) taken out: the agent waits
     instead and the later steps follow from where it is. A vehicle's predicted future never reverses (a learned
     model's drift on a standing car would otherwise roll it back into whoever waits behind it)."""
-    out = np.array(xy, dtype=np.float64, copy=True)
+    xy = np.asarray(xy, dtype=np.float64)
+    steps = np.diff(xy, axis=-2)  # (..., T, 2)
+    length = np.linalg.norm(steps, axis=-1)
+    unit = steps / np.maximum(length, 1e-12)[..., None]
+    long_enough = length >= min_step_m
+    forward = np.empty(length.shape, dtype=bool)
     direction = np.stack([np.cos(initial_heading), np.sin(initial_heading)], -1)
-    for k in range(1, out.shape[-2]):
-        step = xy[..., k, :] - xy[..., k - 1, :]
-        forward = (step * direction).sum(-1) >= 0.0
-        out[..., k, :] = out[..., k - 1, :] + np.where(forward[..., None], step, 0.0)
-        length = np.linalg.norm(step, axis=-1)
-        moving = forward & (length >= min_step_m)
-        direction = np.where(moving[..., None], step / np.maximum(length, 1e-12)[..., None], direction)
-    return out
+    for k in range(steps.shape[-2]):  # only the direction of travel is sequential
+        forward[..., k] = (steps[..., k, :] * direction).sum(-1) >= 0.0
+        direction = np.where((forward[..., k] & long_enough[..., k])[..., None], unit[..., k, :], direction)
+    kept = np.where(forward[..., None], steps, 0.0)
+    return np.cumsum(np.concatenate([xy[..., :1, :], kept], axis=-2), axis=-2)
 
 
 def _speeds(xy: np.ndarray, current_speed: np.ndarray, dt: float) -> np.ndarray:
