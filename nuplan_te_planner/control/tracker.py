@@ -204,22 +204,18 @@ def _horizon_sums(n: int) -> Tuple[float, ...]:
 
 
 @lru_cache(maxsize=8)
-def _lateral_coefficients(n: int, dt: float, wheel_base_m: float) -> np.ndarray:
-    """``(5, 4)``: the lateral model's horizon sums as polynomials in (alpha^2, alpha beta, beta^2, alpha, beta),
-    columns ``sum_a``, ``a_times_b_before``, ``gain_e``, ``gain_psi`` (see :func:`_lateral_command`)."""
+def _lateral_coefficients(n: int, dt: float, wheel_base_m: float) -> Tuple[Tuple[float, ...], ...]:
+    """The lateral model's horizon sums as polynomial coefficients (see :func:`_lateral_command`): ``sum_a`` in
+    (alpha, beta), ``a_times_b_before`` and ``gain_e`` in (alpha^2, alpha beta, beta^2), ``gain_psi`` in (alpha,
+    beta)."""
     s0, s1, s2, st1, skt1, st2, skt2 = _horizon_sums(n)
     inv_l = 1.0 / wheel_base_m
-    coefficients = np.array(
-        [
-            [0.0, inv_l * s1, dt * inv_l * st1, 0.0],
-            [0.0, inv_l * (st1 + s2), dt * inv_l * (skt1 + st2), 0.0],
-            [0.0, inv_l * skt1, dt * inv_l * skt2, 0.0],
-            [s0, 0.0, 0.0, dt * inv_l * s1],
-            [s1, 0.0, 0.0, dt * inv_l * s2],
-        ]
+    return (
+        (s0, s1),
+        (inv_l * s1, inv_l * (st1 + s2), inv_l * skt1),
+        (dt * inv_l * st1, dt * inv_l * (skt1 + st2), dt * inv_l * skt2),
+        (dt * inv_l * s1, dt * inv_l * s2),
     )
-    coefficients.setflags(write=False)
-    return coefficients
 
 
 @lru_cache(maxsize=8)
@@ -250,20 +246,23 @@ def _lateral_command(
     nuPlan multiplies N per-step matrices; per step k the model is e' = e + a_k psi, psi' = psi + b_k delta + h_k,
     delta' = delta + dt u with a_k = v_k dt, b_k = a_k / L, h_k = -a_k kappa_k and v_k = v_0 + accel dt k, so
     a_k = alpha + beta k is linear in k: every sum is a polynomial in alpha and beta, with the horizon sums
-    (:func:`_lateral_coefficients`) and, for the curvature terms, the ``(C, 5)`` curvature moments of the window
+    (:func:`_lateral_coefficients`) and, for the curvature terms, the ``(5, C)`` curvature moments of the window
     (:func:`_curvature_weights`) as coefficients.
     """
     dt = config.discretization_time_s
     n = config.tracking_horizon
     alpha = velocity0 * dt
     beta = acceleration_cmd * dt * dt
-    quadratic = np.stack([alpha * alpha, alpha * beta, beta * beta], axis=1)  # (C, 3)
-    sum_a, a_times_b_before, gain_e, gain_psi = (
-        np.concatenate([quadratic, alpha[:, None], beta[:, None]], axis=1) @ _lateral_coefficients(n, dt, wheel_base_m)
-    ).T
+    aa, ab, bb = alpha * alpha, alpha * beta, beta * beta
+    (s0, s1), (b_aa, b_ab, b_bb), (e_aa, e_ab, e_bb), (p_a, p_b) = _lateral_coefficients(n, dt, wheel_base_m)
+    sum_a = alpha * s0 + beta * s1
+    a_times_b_before = aa * b_aa + ab * b_ab + bb * b_bb
+    gain_e = aa * e_aa + ab * e_ab + bb * e_bb
+    gain_psi = alpha * p_a + beta * p_b
     # sum_k h_k = -sum_k a_k kappa_k and sum_k h_k sum_{j>k} a_j, from the curvature moments
-    h_sum = -(alpha * curvature_moments[:, 0] + beta * curvature_moments[:, 1])
-    a_times_h_before = -np.einsum("cj,cj->c", quadratic, curvature_moments[:, 2:])
+    m0, m1, m2, m3, m4 = curvature_moments
+    h_sum = -(alpha * m0 + beta * m1)
+    a_times_h_before = -(aa * m2 + ab * m3 + bb * m4)
     free_e = lateral_error + heading_error * sum_a + steering * a_times_b_before + a_times_h_before
     free_psi = principal_value(heading_error + steering * sum_a * (1.0 / wheel_base_m) + h_sum)
     free_delta = principal_value(steering)
@@ -319,7 +318,7 @@ def simulate_tracking(
     reference_speeds = np.ascontiguousarray(velocity_profile[:, np.minimum(np.arange(steps) + horizon, last)].T)
     windows = np.minimum(np.arange(steps)[:, None] + window[None, :], last)  # (H, N)
     curvature_windows = np.transpose(curvature_profile[:, windows], (1, 0, 2))  # (H, C, N)
-    curvature_moments = curvature_windows @ _curvature_weights(horizon)  # (H, C, 5)
+    curvature_moments = np.ascontiguousarray(np.moveaxis(curvature_windows @ _curvature_weights(horizon), 2, 1))
     b_long = horizon * dt
     long_gain = b_long * lqr.q_longitudinal
     long_denominator = b_long * b_long * lqr.q_longitudinal + lqr.r_longitudinal
