@@ -49,3 +49,26 @@ def test_planner_bench_times_every_stage_on_sparse_and_dense_scenes_and_the_trim
     stage_cells = dense[0].split()[5:]  # features ... total, total p90
     assert len(stage_cells) == len(planner_bench.STAGE_COLUMNS) + 1 and all(float(c) >= 0 for c in stage_cells)
     assert "/ traffic 20 step median" in out
+
+
+def test_revision_ab_times_a_revision_against_the_working_tree_on_the_same_inputs(capsys):
+    import shutil
+    import subprocess
+
+    import pytest
+
+    from nuplan_te_planner.benchmarks import revision_ab
+
+    if (
+        shutil.which("git") is None
+        or subprocess.run(["git", "rev-parse", "HEAD"], cwd=revision_ab.REPO, capture_output=True).returncode
+    ):
+        pytest.skip("not a git checkout of the project: revision_ab reads a revision's source with git")
+    revision_ab.main(["--rev", "HEAD", "--rounds", "1", "--types", "near_multiple_vehicles", "--steps", "40"])
+    lines = capsys.readouterr().out.splitlines()
+    rows = {line.split("|")[1].strip(): line.split("|")[2:] for line in lines if line.startswith("| ")}
+    for name in ("proposals", "rollouts", "reversing", "model forward"):
+        calls, difference, revision_ms, tree_ms = (float(value) for value in rows[name][:4])
+        assert calls >= 1, name  # the working tree's planner made these calls on the Synth14 steps
+        assert 0.0 <= difference < float("inf"), name  # both versions ran on the same inputs
+        assert revision_ms > 0 and tree_ms > 0, name
