@@ -235,6 +235,8 @@ def test_two_data_parallel_processes_end_with_the_weights_of_one_process(sample_
         "2",
         "--dropout",
         "0",
+        "--bucket-batches",  # both processes compute the sample sizes of a fresh run directory; the main one keeps them
+        "2",
         "--quiet",
     ]
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
@@ -276,6 +278,31 @@ def test_two_data_parallel_processes_end_with_the_weights_of_one_process(sample_
     # one step: 0.02% of the 10M weights beyond 1e-6, none beyond 0.41 lr; on these two steps 0.2-0.3% (2026-12-17).
     assert (difference > 1e-6).double().mean() < 1e-2
     assert difference.max() < 2e-3  # two steps of at most lr each
+
+
+def test_two_processes_saving_the_same_file_at_once_both_succeed(tmp_path, monkeypatch):
+    """Data-parallel processes may save the same file (a fresh run's sample sizes): another process's whole save
+    between this one's write and rename must not take this one's temporary file away (it did, with one temporary
+    name for all: ``FileNotFoundError`` on ``sample_sizes.pt.partial``)."""
+    from nuplan_te_planner.training.trainer import _save_atomic
+
+    path = str(tmp_path / "sample_sizes.pt")
+    sizes = {"sizes": torch.arange(3)}
+    pid, rename = os.getpid(), os.replace
+    interleaved = []
+
+    def rename_after_the_other_process_saved(src, dst):
+        if not interleaved:
+            interleaved.append(src)
+            monkeypatch.setattr(os, "getpid", lambda: pid + 1)
+            _save_atomic(sizes, path)  # the other process: write, rename
+            monkeypatch.setattr(os, "getpid", lambda: pid)
+        rename(src, dst)
+
+    monkeypatch.setattr(os, "replace", rename_after_the_other_process_saved)
+    _save_atomic(sizes, path)
+    assert interleaved and torch.equal(torch.load(path, weights_only=True)["sizes"], torch.arange(3))
+    assert sorted(os.listdir(tmp_path)) == ["sample_sizes.pt"]
 
 
 @pytest.mark.parametrize("precision", ["bf16", "fp16"])

@@ -507,20 +507,28 @@ class _StopSignal:
             signal.signal(signum, previous)
 
 
-def _sample_sizes(dataset: torch.utils.data.Dataset, digest: str, out_dir: str, workers: int) -> torch.Tensor:
-    """:func:`sample_token_counts` of the training set, kept in the run directory (a resumed piece reads them)."""
+def _sample_sizes(
+    dataset: torch.utils.data.Dataset, digest: str, out_dir: str, workers: int, write: bool = True
+) -> torch.Tensor:
+    """:func:`sample_token_counts` of the training set, kept in the run directory (a resumed piece reads them).
+
+    :param write: whether this process keeps them (the main one; every process computes the same sizes).
+    """
     path = os.path.join(out_dir, "sample_sizes.pt")
     if os.path.isfile(path):
         saved = torch.load(path, weights_only=True)
         if saved["digest"] == digest:
             return saved["sizes"]
     sizes = sample_token_counts(dataset, workers)
-    _save_atomic({"digest": digest, "sizes": sizes}, path)
+    if write:
+        _save_atomic({"digest": digest, "sizes": sizes}, path)
     return sizes
 
 
 def _save_atomic(obj: Any, path: str) -> None:
-    partial = path + ".partial"
+    """``torch.save`` to a temporary name of this process, then renamed: readers never see a partial file, and two
+    processes saving the same path never rename each other's file away."""
+    partial = f"{path}.{os.getpid()}.partial"
     torch.save(obj, partial)
     os.replace(partial, path)
 
@@ -737,7 +745,9 @@ def train(
 
             budget_s = None if max_minutes is None else 60.0 * max_minutes
             sample_sizes = (
-                _sample_sizes(train_set, digest, out_dir, config.workers) if config.bucket_batches > 1 else None
+                _sample_sizes(train_set, digest, out_dir, config.workers, write=main_process)
+                if config.bucket_batches > 1
+                else None
             )
             steps_this_call = 0
             while run.epoch <= config.epochs:
