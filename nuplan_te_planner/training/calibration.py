@@ -4,9 +4,11 @@ The paper's thresholds ([30, 28] and so on) belong to the GameFormer checkpoint 
 modes' spread by the expected step length, so its scale follows how concentrated a model's modes are (a model trained
 briefly on Synth14 gives level-0 TEs in the tens of thousands). ``te-planner calibrate`` picks the thresholds
 level by level from a sample set: ``T^{k-1}`` is the ``fraction[k-1]`` quantile of the level ``k-1`` TE of the
-agents still active before level ``k`` (neighbours only unless the gate may freeze the ego; the threshold is the
-smallest TE that stays active, in the gate's float32, so the split is exact), given the thresholds already chosen
-for the earlier levels.
+agents still active before level ``k`` (neighbours only unless the gate may freeze the ego), given the thresholds
+already chosen for the earlier levels. The threshold lies halfway between the largest TE frozen and the smallest kept
+(above the largest by a relative :data:`SPLIT_MARGIN` when all are frozen), not on either: a forward in another batch
+(another padding trim, other summation orders) gives the same agents TEs that differ in the last bits, and a
+threshold on one of them would split them by chance.
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ import torch
 from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.model import GameFormer
 from nuplan_te_planner.training.samples import iterate_batches
+
+#: Relative margin above the largest TE when every candidate is to be frozen.
+SPLIT_MARGIN = 1e-3
 
 
 @dataclass(frozen=True)
@@ -75,10 +80,11 @@ def calibrate_thresholds(
             cut = min(max(int(round(float(fractions[k - 1]) * len(ordered))), 0), len(ordered))
             if cut == 0:
                 threshold = -math.inf
-            elif cut == len(ordered):  # freeze = TE < T: just above the largest
-                threshold = float(torch.nextafter(ordered[-1], ordered.new_tensor(math.inf)))
-            else:  # the first value kept: everything below it is frozen
-                threshold = float(ordered[cut])
+            elif cut == len(ordered):  # freeze = TE < T: above the largest, by a margin
+                largest = float(ordered[-1])
+                threshold = largest + max(abs(largest) * SPLIT_MARGIN, 1e-12)
+            else:  # halfway between the largest frozen and the smallest kept
+                threshold = 0.5 * (float(ordered[cut - 1]) + float(ordered[cut]))
             chosen.append(threshold)
             shares.append(float((ordered < threshold).double().mean()))
             counts.append(int(ordered.numel()))
