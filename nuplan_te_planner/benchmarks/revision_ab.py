@@ -103,7 +103,7 @@ def _largest_difference(a: object, b: object) -> float:
     if isinstance(a, np.ndarray):
         return float(np.nanmax(np.abs(a - b))) if a.size else 0.0
     if isinstance(a, dict):
-        return max((_largest_difference(a[k], b[k]) for k in a if not k.endswith("_active")), default=0.0)
+        return max((_largest_difference(a[k], b[k]) for k in a), default=0.0)
     if isinstance(a, (tuple, list)):
         return max((_largest_difference(x, y) for x, y in zip(a, b)), default=0.0)
     if hasattr(a, "__dataclass_fields__"):
@@ -133,7 +133,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     logging.getLogger("nuplan_te_planner").setLevel(logging.ERROR)
     torch.set_num_threads(args.threads)
-    from nuplan_te_planner.scenarios.families import FAMILIES
+    from nuplan_te_planner.scenarios.families import FAMILIES, generate
 
     types_ = args.types or sorted(FAMILIES)
     planner, calls = capture_calls(types_, args.steps)
@@ -160,18 +160,12 @@ def main(argv=None) -> None:
     )
     old_model.load_state_dict(model.state_dict())
     old_model.eval()
-    features = [planner.features.build(generate_scene(t, args.steps[0])).tensors("cpu") for t in types_]
+    features = [planner.features.build(generate(t, 0).scene(args.steps[0])).tensors("cpu") for t in types_]
     inputs = [((f,), {}) for f in features]
     with torch.inference_mode():
         difference = max(_largest_difference(old_model(*a), model(*a)) for a, _ in inputs)
         old_ms, new_ms = time_pair(old_model, model, inputs, args.rounds)
     print(f"| model forward | {len(inputs)} | {difference:.1e} | {old_ms:.2f} | {new_ms:.2f} | {new_ms / old_ms:.2f} |")
-
-
-def generate_scene(scenario_type: str, step: int):
-    from nuplan_te_planner.scenarios.families import generate
-
-    return generate(scenario_type, 0).scene(step)
 
 
 if __name__ == "__main__":
