@@ -1,6 +1,7 @@
-"""``te-planner``: simulate the built-in Synth14 suite and draw runs (devkit-free).
+"""``te-planner``: simulate the built-in Synth14 suite or recorded logs and draw runs (devkit-free).
 
 te-planner simulate --suite synth14 --challenge all --planner te_planner --scenarios-per-type 1 --seed 0 --out DIR
+te-planner simulate --suite reallogs --data DIR [DIR ...] --planner te_planner --preset synth14 --out DIR
 te-planner render --type waiting_for_pedestrian_to_cross --seed 0 --out DIR [--gif]
 te-planner nuplan --challenge all --planner te_gameformer --out DIR [HYDRA_OVERRIDE ...]   (needs nuplan-devkit)
 te-planner crosscheck DIR [--planner NAME]   (our metrics on nuPlan's own simulation logs, next to nuPlan's scores)
@@ -64,11 +65,34 @@ def _simulate(args: argparse.Namespace) -> int:
 
     challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
     spec = _planner_spec(args)
+    reallog_scenarios, skipped, window = None, [], None
+    if args.suite == "reallogs":
+        from nuplan_te_planner.reallogs import WindowConfig, load_suite
+
+        if not args.data:
+            raise SystemExit("--suite reallogs needs --data DIR [DIR ...] (folders are searched recursively)")
+        window = WindowConfig(egos_per_log=args.egos_per_log)
+        reallog_scenarios, skipped = load_suite(args.data, window)
+        for skip in skipped:
+            print(f"skipped {skip.path}: {skip.reason}")
+        if not reallog_scenarios:
+            raise SystemExit(f"no scenario in {' '.join(args.data)} ({len(skipped)} files or egos skipped)")
     results = run_suite(
-        spec, challenges, args.scenarios_per_type, args.seed, args.types, args.workers, progress=not args.quiet
+        spec,
+        challenges,
+        args.scenarios_per_type,
+        args.seed,
+        args.types,
+        args.workers,
+        progress=not args.quiet,
+        reallog_scenarios=reallog_scenarios,
+        reallog_window=window,
     )
-    table = write_results(results, args.out)
-    print(f"\n{args.planner} on {args.suite} ({args.scenarios_per_type} per type, seed {args.seed}); scores x100\n")
+    table = write_results(results, args.out, per_file=args.suite == "reallogs", skipped=skipped)
+    if args.suite == "reallogs":
+        print(f"\n{args.planner} on {len(reallog_scenarios)} recorded-log scenarios; scores x100, per source\n")
+    else:
+        print(f"\n{args.planner} on {args.suite} ({args.scenarios_per_type} per type, seed {args.seed}); scores x100\n")
     print(table)
     for row in runtime_rows(results):
         print(
@@ -388,7 +412,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log warnings of every planner step")
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="run a planner on the suite and print nuPlan-style results")
-    sim.add_argument("--suite", default="synth14", choices=["synth14"])
+    sim.add_argument("--suite", default="synth14", choices=["synth14", "reallogs"])
+    sim.add_argument(
+        "--data",
+        nargs="+",
+        default=None,
+        metavar="PATH",
+        help="--suite reallogs: ScenarioNet .pkl files / databases and CommonRoad .xml files, folders searched "
+        "recursively",
+    )
+    sim.add_argument(
+        "--egos-per-log",
+        type=int,
+        default=1,
+        help="--suite reallogs: scenarios per log file (the logged ego first, then the longest-observed vehicles)",
+    )
     sim.add_argument("--challenge", default="all", choices=["all", *CHALLENGES])
     sim.add_argument("--planner", default="te_planner", choices=PLANNERS)
     sim.add_argument("--scenarios-per-type", type=int, default=1)

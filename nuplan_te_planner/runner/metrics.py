@@ -105,12 +105,13 @@ def closed_loop_metrics(history: RunHistory, scorer_config: Optional[ScorerConfi
     scene = Scene(scenario.expert_history(s), scenario.agents_window(s), context, scenario.route_roadblock_ids)
     scoring_map = ScoringMap(scene, MapConfig(path_length_m=1000.0))
     agents: AgentsHistory = scenario.agents
+    agent_pose, agent_speed = _absent_far_away(history.agent_pose, history.agent_speed, agents.observed[s:])
     forecasts = AgentForecasts(
         agents.track_tokens,
         agents.agent_type,
         agents.size[s],
-        history.agent_pose.transpose(1, 0, 2)[:, None],
-        history.agent_speed.T[:, None],
+        agent_pose.transpose(1, 0, 2)[:, None],
+        agent_speed.T[:, None],
         np.ones((len(agents), 1)),
         np.zeros(len(agents), dtype=bool),
     )
@@ -121,6 +122,25 @@ def closed_loop_metrics(history: RunHistory, scorer_config: Optional[ScorerConfi
     return {
         CLOSED_LOOP_NAMES[name]: float(scores.metrics[name][0]) for name in MULTIPLICATIVE_METRICS + WEIGHTED_METRICS
     }
+
+
+#: where an agent that is not in the scene at a step (a recorded track before it appears or after it is lost)
+#: is put for the metrics: far from everything, so that it neither collides nor counts for time to collision [m]
+ABSENT_AGENT_XY_M = (1.0e7, 1.0e7)
+
+
+def _absent_far_away(pose: np.ndarray, speed: np.ndarray, observed: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``pose`` ``(N + 1, A, 3)`` and ``speed`` ``(N + 1, A)`` with unobserved entries moved away (unchanged when
+    every agent is observed throughout, as in Synth14)."""
+    observed = observed[: len(pose)]
+    if observed.all():
+        return pose, speed
+    pose, speed = pose.copy(), speed.copy()
+    absent = ~observed
+    pose[absent, 0] = ABSENT_AGENT_XY_M[0] + 100.0 * np.nonzero(absent)[1]
+    pose[absent, 1] = ABSENT_AGENT_XY_M[1]
+    speed[absent] = 0.0
+    return pose, speed
 
 
 def open_loop_metrics(history: RunHistory, config: OpenLoopConfig = OpenLoopConfig()) -> Dict[str, float]:
@@ -138,11 +158,19 @@ def open_loop_metrics(history: RunHistory, config: OpenLoopConfig = OpenLoopConf
             ],
             -1,
         )
-        index = np.minimum(step + 10 * np.arange(1, horizon + 1), len(scenario.ego.pose) - 1)
+        wanted = step + 10 * np.arange(1, horizon + 1)
+        index = np.minimum(wanted, len(scenario.ego.pose) - 1)
         expert = scenario.ego.pose[index]
         p, x = PACIFICA.center_pose(planned), PACIFICA.center_pose(expert)
-        errors.append(np.hypot(p[:, 0] - x[:, 0], p[:, 1] - x[:, 1]))
-        heading_errors.append(np.abs(np.angle(np.exp(1j * (p[:, 2] - x[:, 2])))))
+        error = np.hypot(p[:, 0] - x[:, 0], p[:, 1] - x[:, 1])
+        heading_error = np.abs(np.angle(np.exp(1j * (p[:, 2] - x[:, 2]))))
+        logged = wanted < len(scenario.ego.pose)
+        if not logged.all():  # a recorded log ends sooner: the missing seconds repeat the last compared one
+            last = max(int(np.flatnonzero(logged)[-1]) if logged.any() else 0, 0)
+            error[~logged] = error[last] if logged.any() else error[0]
+            heading_error[~logged] = heading_error[last] if logged.any() else heading_error[0]
+        errors.append(error)
+        heading_errors.append(heading_error)
     errors, heading_errors = np.array(errors), np.array(heading_errors)  # (frames, horizon)
     ade = np.array([errors[:, :h].mean(axis=1) for h in config.horizons_s])  # (horizons, frames)
     fde = np.array([errors[:, h - 1] for h in config.horizons_s])

@@ -167,13 +167,17 @@ def _closed_loop(scenario: Scenario, planner: RunnerPlanner, reactive: bool) -> 
     agent_speed = np.linalg.norm(agents.velocity, axis=-1)
     traffic = None
     if reactive:
-        traffic = TrafficSimulation(
-            (scenario.ego_actor, *scenario.agent_actors), DT_S, scenario.lights, external_index=0
-        )
-        for k in range(s):  # replay the past with the expert as the external actor
+        t0 = scenario.traffic_start_step
+        lights = {lane: states[t0:] for lane, states in scenario.lights.items()}
+        traffic = TrafficSimulation((scenario.ego_actor, *scenario.agent_actors), DT_S, lights, external_index=0)
+        replayed = np.asarray(scenario.replayed_agents, dtype=np.int64)
+        for k in range(t0, s):  # replay the past with the expert as the external actor
+            _replay(traffic, replayed, agent_pose, agent_speed, agents.observed, k)
             traffic.step(PACIFICA.center_pose(log.pose[k]), float(log.velocity_body[k, 0]))
         agent_pose[s] = traffic.pose[1:]
         agent_speed[s] = traffic.v[1:]
+        agent_pose[s, replayed] = agents.pose[s, replayed]
+        agent_speed[s, replayed] = np.linalg.norm(agents.velocity[s, replayed], axis=-1)
     state = _expert_state(scenario, s)
     yaw_rate[s] = state.yaw_rate_rps
     planned: List[Tuple[int, PlannedTrajectory]] = []
@@ -208,9 +212,12 @@ def _closed_loop(scenario: Scenario, planner: RunnerPlanner, reactive: bool) -> 
             pose[nxt].copy(), float(speed[nxt]), float(accel[nxt]), float(steer[nxt]), float(yaw_rate[nxt])
         )
         if traffic is not None:
+            _replay(traffic, replayed, agent_pose, agent_speed, agents.observed, step)
             traffic.step(PACIFICA.center_pose(pose[step]), float(speed[step]))
             agent_pose[nxt] = traffic.pose[1:]
             agent_speed[nxt] = traffic.v[1:]
+            agent_pose[nxt, replayed] = agents.pose[nxt, replayed]
+            agent_speed[nxt, replayed] = np.linalg.norm(agents.velocity[nxt, replayed], axis=-1)
     ego = Rollout(
         time_s=np.arange(e - s + 1) * DT_S,
         pose=pose[None, s : e + 1],
@@ -232,6 +239,22 @@ def _closed_loop(scenario: Scenario, planner: RunnerPlanner, reactive: bool) -> 
         runtime_s,
         failures,
     )
+
+
+def _replay(
+    traffic: TrafficSimulation,
+    replayed: np.ndarray,
+    agent_pose: np.ndarray,
+    agent_speed: np.ndarray,
+    observed: np.ndarray,
+    step: int,
+) -> None:
+    """Agents that replay the log take their logged state of ``step`` in the traffic model (actor = agent + 1,
+    the ego is actor 0); those not observed then are hidden from the others."""
+    if len(replayed):
+        traffic.set_states(
+            replayed + 1, agent_pose[step, replayed], agent_speed[step, replayed], observed[step, replayed]
+        )
 
 
 def _agents_window(agents: AgentsHistory, pose: np.ndarray, speed: np.ndarray, lo: int, step: int) -> AgentsHistory:

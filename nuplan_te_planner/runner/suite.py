@@ -82,9 +82,20 @@ def _init_worker(spec: PlannerSpec, threads: int) -> None:
     _WORKER_PLANNER = spec.build()
 
 
-def _task(job: Tuple[str, int, str]) -> ScenarioResult:
-    scenario_type, seed, challenge = job
-    return evaluate(run(generate(scenario_type, seed), _WORKER_PLANNER, challenge))
+def _task(job: Tuple) -> ScenarioResult:
+    """A Synth14 job ``(type, seed, challenge)`` or a recorded-log job ``("reallog", file, index, challenge)``."""
+    if job[0] == REALLOG_JOB:
+        from nuplan_te_planner.reallogs import log_scenarios
+
+        _, path, index, challenge, window = job
+        scenario = log_scenarios(path, window)[0][index]
+    else:
+        scenario_type, seed, challenge = job
+        scenario = generate(scenario_type, seed)
+    return evaluate(run(scenario, _WORKER_PLANNER, challenge))
+
+
+REALLOG_JOB = "reallog"
 
 
 def run_suite(
@@ -95,8 +106,14 @@ def run_suite(
     types: Optional[Iterable[str]] = None,
     workers: int = 2,
     progress: bool = True,
+    reallog_scenarios: Optional[Sequence[Tuple[str, int, str]]] = None,
+    reallog_window=None,
 ) -> List[ScenarioResult]:
-    """Every (scenario, challenge) pair; ``workers`` processes (1 runs in this process)."""
+    """Every (scenario, challenge) pair; ``workers`` processes (1 runs in this process).
+
+    ``reallog_scenarios``: ``(file, index, token)`` of recorded-log scenarios (:func:`nuplan_te_planner.reallogs.
+    load_suite`, cut with ``reallog_window``, a :class:`~nuplan_te_planner.reallogs.WindowConfig`) to run instead of
+    Synth14's (then ``scenarios_per_type``, ``seed`` and ``types`` are not used)."""
     if spec.name not in PLANNERS:
         raise ValueError(f"unknown planner {spec.name!r}; known: {PLANNERS}")
     if spec.name == "te_planner":  # a bad option or checkpoint fails here, not in every worker
@@ -104,16 +121,23 @@ def run_suite(
         spec = replace(spec, checkpoint=resolve_checkpoint(spec.checkpoint) or RANDOM_WEIGHTS)
         if spec.checkpoint != RANDOM_WEIGHTS and not os.path.isfile(spec.checkpoint):
             raise FileNotFoundError(f"checkpoint {spec.checkpoint!r} does not exist (see checkpoints/README.md)")
-    names = sorted(FAMILIES) if types is None else list(types)
-    unknown = set(names) - set(FAMILIES)
-    if unknown:
-        raise KeyError(f"unknown scenario types {sorted(unknown)}; known: {sorted(FAMILIES)}")
     for challenge in challenges:
         if challenge not in CHALLENGES:
             raise ValueError(f"unknown challenge {challenge!r}; known: {CHALLENGES}")
-    jobs = [
-        (name, seed + k, challenge) for challenge in challenges for name in names for k in range(scenarios_per_type)
-    ]
+    if reallog_scenarios is not None:
+        jobs: List[Tuple] = [
+            (REALLOG_JOB, path, index, challenge, reallog_window)
+            for challenge in challenges
+            for path, index, _ in reallog_scenarios
+        ]
+    else:
+        names = sorted(FAMILIES) if types is None else list(types)
+        unknown = set(names) - set(FAMILIES)
+        if unknown:
+            raise KeyError(f"unknown scenario types {sorted(unknown)}; known: {sorted(FAMILIES)}")
+        jobs = [
+            (name, seed + k, challenge) for challenge in challenges for name in names for k in range(scenarios_per_type)
+        ]
     bar = tqdm(total=len(jobs), desc=f"{spec.name}", unit="run", disable=not progress)
     results: List[ScenarioResult] = []
     threads = max(1, (os.cpu_count() or 1) // max(workers, 1))
@@ -139,12 +163,22 @@ def run_suite(
     return results
 
 
-def leaderboard(results: Sequence[ScenarioResult]) -> Tuple[List[str], List[List[str]]]:
-    """Rows: every scenario type and ``all``; columns: the challenges' scores x100 (nuPlan's aggregation)."""
+def log_file_of(token: str) -> str:
+    """The ``<source>/<file stem>`` part of a recorded-log scenario token (``<source>/<file>/<ego>/<start>``)."""
+    return "/".join(token.split("/")[:2])
+
+
+def leaderboard(results: Sequence[ScenarioResult], group_by_file: bool = False) -> Tuple[List[str], List[List[str]]]:
+    """Rows: every scenario type (or, ``group_by_file``, every recorded log file) and ``all``; columns: the
+    challenges' scores x100 (nuPlan's aggregation)."""
+    if group_by_file:
+        results = [replace(r, scenario_type=log_file_of(r.token)) for r in results]
     challenges = [c for c in CHALLENGES if any(r.challenge == c for r in results)]
     tables = {c: aggregate([r for r in results if r.challenge == c]) for c in challenges}
     types = sorted({r.scenario_type for r in results})
-    header = ["scenario type", "scenarios"] + [CHALLENGE_COLUMNS[c] for c in challenges]
+    header = ["log file" if group_by_file else "scenario type", "scenarios"] + [
+        CHALLENGE_COLUMNS[c] for c in challenges
+    ]
     rows = []
     for name in types + ["final_score"]:
         counts = {tables[c][name][1] for c in challenges if name in tables[c]}
@@ -180,8 +214,14 @@ def runtime_rows(results: Sequence[ScenarioResult]) -> List[Dict[str, object]]:
     return rows
 
 
-def write_results(results: Sequence[ScenarioResult], out: str) -> str:
-    """Write the leaderboard, per-scenario metrics and runtime statistics; returns the leaderboard as Markdown."""
+def write_results(
+    results: Sequence[ScenarioResult], out: str, per_file: bool = False, skipped: Sequence[object] = ()
+) -> str:
+    """Write the leaderboard, per-scenario metrics and runtime statistics; returns the leaderboard as Markdown.
+
+    ``per_file`` (recorded logs): also ``leaderboard_files.csv`` / ``.md``, one row per log file; ``skipped``:
+    :class:`~nuplan_te_planner.reallogs.SkippedWindow` entries, written to ``skipped.csv`` (the leaderboard's notes).
+    """
     os.makedirs(out, exist_ok=True)
     header, rows = leaderboard(results)
     with open(os.path.join(out, "leaderboard.csv"), "w", newline="") as f:
@@ -189,6 +229,17 @@ def write_results(results: Sequence[ScenarioResult], out: str) -> str:
     table = markdown(header, rows)
     with open(os.path.join(out, "leaderboard.md"), "w") as f:
         f.write(table + "\n")
+    if per_file:
+        file_header, file_rows = leaderboard(results, group_by_file=True)
+        with open(os.path.join(out, "leaderboard_files.csv"), "w", newline="") as f:
+            csv.writer(f).writerows([file_header, *file_rows])
+        with open(os.path.join(out, "leaderboard_files.md"), "w") as f:
+            f.write(markdown(file_header, file_rows) + "\n")
+    if per_file or skipped:
+        with open(os.path.join(out, "skipped.csv"), "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["file", "reason"])
+            writer.writerows([[getattr(s, "path", ""), getattr(s, "reason", str(s))] for s in skipped])
     for challenge in CHALLENGES:
         subset = [r for r in results if r.challenge == challenge]
         if not subset:

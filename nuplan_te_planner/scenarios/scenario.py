@@ -48,6 +48,10 @@ class Scenario:
     :param lights: light-controlled connector id -> ``(T,)`` state per log step.
     :param agent_actors: the traffic-model actors behind ``agents`` (paths for reactive runs), same order.
     :param ego_actor: the traffic-model actor that drove the expert (its path follows the route).
+    :param traffic_start_step: the log step at which ``agent_actors`` are in their initial state (reactive runs
+        replay the traffic model from there, with the expert driving the ego).
+    :param replayed_agents: indices of the agents that replay the log in reactive runs instead of reacting
+        (recorded logs: pedestrians, static objects, vehicles that appear after the start).
     """
 
     token: str
@@ -63,6 +67,8 @@ class Scenario:
     ego_actor: Actor
     start_step: int = PAST_STEPS
     duration_steps: int = DURATION_STEPS
+    traffic_start_step: int = 0
+    replayed_agents: Tuple[int, ...] = ()
 
     @property
     def end_step(self) -> int:

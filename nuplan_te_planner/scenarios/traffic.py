@@ -256,7 +256,18 @@ class TrafficSimulation:
         self.speed_cap = self.paths.curvature_speed_caps(self.idm.max_lateral_acceleration_mps2)
         self.step_index = 0
         self.pose = self.paths.pose_at(self.s + self.offset)
+        self.present = np.ones(n, dtype=bool)  # an absent actor (not in the scene now) is nobody's leader
         self._n = n
+
+    def set_states(self, indices: np.ndarray, pose: np.ndarray, speed_mps: np.ndarray, present: np.ndarray) -> None:
+        """Put actors ``indices`` at ``pose`` ``(k, 3)`` with ``speed_mps`` ``(k,)`` before the next :meth:`step`
+        (actors replayed from a log); ``present`` ``(k,)`` False hides an actor from the others."""
+        indices = np.asarray(indices, dtype=np.int64)
+        if not len(indices):
+            return
+        self.pose[indices] = pose
+        self.v[indices] = speed_mps
+        self.present[indices] = present
 
     def _obstacle_gaps(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
         """Gap [m] to the nearest obstacle ahead and its speed, per actor."""
@@ -265,7 +276,7 @@ class TrafficSimulation:
         s_on, lateral = self.paths.project_window(self.pose[:, :2], s, 0.0, p.lookahead_m)
         corridor = lateral <= (width[:, None] + width[None, :]) / 2.0 + p.corridor_margin_m
         np.fill_diagonal(corridor, False)
-        candidate = corridor & (s_on > s[:, None] + 0.5 * length[:, None])
+        candidate = corridor & (s_on > s[:, None] + 0.5 * length[:, None]) & self.present[None, :]
         gap = np.where(candidate, s_on - s[:, None] - 0.5 * (length[:, None] + length[None, :]), np.inf)
         lead_speed = np.where(candidate, v[None, :], 0.0)
         stop_gap = np.full(n, np.inf)

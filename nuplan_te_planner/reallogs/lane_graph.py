@@ -1,0 +1,334 @@
+"""Lane records of a recorded log -> a :class:`~nuplan_te_planner.scenarios.map.ScenarioMap` in nuPlan's terms.
+
+Recorded maps give less than nuPlan's: some give lane polygons, some per-point widths, some neither; some give
+connectivity, some not; none gives nuPlan's roadblocks (lane groups). What is missing is rebuilt from the geometry:
+
+* **Polygons**: given rings are kept; otherwise the centre line offset by half the given widths (per point, left and
+  right), otherwise by half of :attr:`LaneGraphConfig.default_width_m`.
+* **Successors**: given ones are kept; a lane without any (the source wrote none) gets as successors the lanes whose
+  first centre-line point lies within ``join_distance_m`` of its last point with a heading within
+  ``join_heading_rad``.
+* **Roadblocks** (nuPlan's lane groups): lanes side by side in the same direction, linked by the source's
+  same-direction neighbours or, where it gives none, by their polygons touching along ``min_shared_length_m`` with
+  parallel headings, form one roadblock (connected components). A connector's roadblock connector is the pair of
+  roadblocks it joins (``<from>-><to>``), as nuPlan groups lane connectors.
+* **Connectors** (lanes inside intersections): the source's flag where it has one; otherwise a lane is a connector
+  when it leaves a fork (its predecessor has several successors) or ends a merge (it has several predecessors) and
+  is short (at most ``max_connector_length_m``).
+
+Everything here is in the log's global frame, metres, radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import shapely
+
+from nuplan_te_planner.scenarios import geometry
+from nuplan_te_planner.scenarios.map import ScenarioMap
+from nuplan_te_planner.scene import LaneSet, PolylineSet, TrafficLightStatus
+
+
+@dataclass(frozen=True)
+class LaneRecord:
+    """One lane as a source gives it.
+
+    :param lane_id: the source's id (unique in the log).
+    :param centerline: ``(P, 2)`` centre line in driving direction [m].
+    :param polygon: optional ``(Q, 2)`` ring of the lane's area.
+    :param half_widths_m: optional ``(P, 2)`` left and right distance from the centre line to the edges, per point.
+    :param successors: / :param predecessors: ids of the lanes it leads into / comes from; None: not given.
+    :param neighbors: ids of the lanes beside it in the same direction (None: not given).
+    :param speed_limit_mps: NaN where unknown.
+    :param is_connector: the source's "inside an intersection" flag; None: not given.
+    """
+
+    lane_id: str
+    centerline: np.ndarray
+    polygon: Optional[np.ndarray] = None
+    half_widths_m: Optional[np.ndarray] = None
+    successors: Optional[Tuple[str, ...]] = None
+    predecessors: Optional[Tuple[str, ...]] = None
+    neighbors: Optional[Tuple[str, ...]] = None
+    speed_limit_mps: float = float("nan")
+    is_connector: Optional[bool] = None
+
+
+@dataclass(frozen=True)
+class LaneGraphConfig:
+    """How missing map parts are rebuilt (metres, radians)."""
+
+    default_width_m: float = 3.5
+    join_distance_m: float = 1.0
+    join_heading_rad: float = np.pi / 4
+    neighbor_gap_m: float = 0.5
+    neighbor_heading_rad: float = np.pi / 9
+    min_shared_length_m: float = 3.0
+    max_connector_length_m: float = 60.0
+    resample_spacing_m: float = 1.0
+
+
+@dataclass
+class MapExtras:
+    """What a source gives besides lanes: crosswalk / stop-line / drivable rings and the lanes that carry lights."""
+
+    crosswalks: List[np.ndarray] = field(default_factory=list)
+    stop_lines: List[np.ndarray] = field(default_factory=list)
+    stop_line_lanes: List[str] = field(default_factory=list)
+    carparks: List[np.ndarray] = field(default_factory=list)
+    light_lanes: List[str] = field(default_factory=list)
+
+
+def clean_polyline(points: np.ndarray, min_step_m: float = 1e-3) -> np.ndarray:
+    """``(P, 2)`` finite points with repeated ones removed (a polyline with fewer than 2 left is returned as is)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, np.asarray(points).shape[-1])[:, :2]
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) < 2:
+        return points
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > min_step_m])
+    return points[keep]
+
+
+def _boundaries(record: LaneRecord, line: np.ndarray, width_m: float) -> Tuple[np.ndarray, np.ndarray]:
+    if record.half_widths_m is not None and len(record.half_widths_m) == len(record.centerline):
+        raw = clean_polyline(record.centerline)
+        hw = np.asarray(record.half_widths_m, dtype=np.float64)
+        if len(raw) == len(hw) and np.isfinite(hw).all() and (hw > 0.2).all():
+            s_raw = geometry.arc_length(raw)
+            s = geometry.arc_length(line) * (s_raw[-1] / max(geometry.arc_length(line)[-1], 1e-9))
+            left_w = np.interp(s, s_raw, hw[:, 0])
+            right_w = np.interp(s, s_raw, hw[:, 1])
+            normal_left = geometry.offset(line, 1.0) - line
+            return line + normal_left * left_w[:, None], line - normal_left * right_w[:, None]
+    return geometry.offset(line, width_m / 2.0), geometry.offset(line, -width_m / 2.0)
+
+
+def _valid_ring(ring: Optional[np.ndarray]) -> Optional[np.ndarray]:
+    if ring is None:
+        return None
+    ring = clean_polyline(ring)
+    if len(ring) < 3:
+        return None
+    polygon = shapely.make_valid(shapely.Polygon(ring))
+    if polygon.is_empty or polygon.area < 0.5:
+        return None
+    if polygon.geom_type != "Polygon":  # a self-touching ring: keep its largest part
+        parts = [g for g in getattr(polygon, "geoms", []) if g.geom_type == "Polygon"]
+        if not parts:
+            return None
+        polygon = max(parts, key=lambda g: g.area)
+    return np.asarray(polygon.exterior.coords)[:-1, :2]
+
+
+def build_map(
+    records: Sequence[LaneRecord], extras: Optional[MapExtras] = None, config: LaneGraphConfig = LaneGraphConfig()
+) -> Tuple[ScenarioMap, List[str]]:
+    """The map of ``records`` (lanes with fewer than 2 distinct points are dropped) and notes on what was rebuilt.
+
+    :raises ValueError: no usable lane.
+    """
+    extras = extras or MapExtras()
+    notes: List[str] = []
+    lanes: List[LaneRecord] = []
+    lines: List[np.ndarray] = []
+    dropped = 0
+    for record in records:
+        line = clean_polyline(record.centerline)
+        if len(line) < 2 or geometry.arc_length(line)[-1] < 0.5:
+            dropped += 1
+            continue
+        lanes.append(record)
+        lines.append(geometry.resample(line, config.resample_spacing_m))
+    if dropped:
+        notes.append(f"{dropped} lanes without a usable centre line dropped")
+    if not lanes:
+        raise ValueError("the log has no lane with a usable centre line")
+    ids = [r.lane_id for r in lanes]
+    if len(set(ids)) != len(ids):
+        raise ValueError("lane ids must be unique")
+    known = set(ids)
+    n = len(lanes)
+
+    # polygons and boundaries
+    rings, lefts, rights, widths = [], [], [], []
+    rebuilt_polygons = 0
+    for record, line in zip(lanes, lines):
+        ring = _valid_ring(record.polygon)
+        given_width = None
+        if ring is not None:
+            given_width = float(np.clip(shapely.Polygon(ring).area / max(geometry.arc_length(line)[-1], 1.0), 2.0, 6.0))
+        width = given_width or config.default_width_m
+        if record.half_widths_m is not None:
+            hw = np.asarray(record.half_widths_m, dtype=np.float64)
+            if hw.size and np.isfinite(hw).all():
+                width = float(np.clip(np.median(hw.sum(axis=1)), 2.0, 8.0))
+        left, right = _boundaries(record, line, width)
+        if ring is None:
+            rebuilt_polygons += 1
+            ring = np.concatenate([left, right[::-1]], axis=0)
+        rings.append(ring)
+        lefts.append(left)
+        rights.append(right)
+        widths.append(width)
+    if rebuilt_polygons:
+        notes.append(f"{rebuilt_polygons} lane polygons built from centre lines and widths")
+
+    # successors
+    starts = np.array([line[0] for line in lines])
+    ends = np.array([line[-1] for line in lines])
+    start_heading = np.array([geometry.headings(line)[0] for line in lines])
+    end_heading = np.array([geometry.headings(line)[-2] for line in lines])
+    successors: List[List[str]] = []
+    rebuilt = 0
+    for k, record in enumerate(lanes):
+        if record.successors is not None and (record.successors or record.predecessors is not None):
+            successors.append([s for s in record.successors if s in known])
+            continue
+        close = np.linalg.norm(starts - ends[k], axis=1) <= config.join_distance_m
+        aligned = np.abs(np.angle(np.exp(1j * (start_heading - end_heading[k])))) <= config.join_heading_rad
+        found = np.flatnonzero(close & aligned)
+        successors.append([ids[j] for j in found if j != k])
+        rebuilt += 1
+    for k, record in enumerate(lanes):  # predecessors a source gives but successors it does not
+        for p in record.predecessors or ():
+            if p in known:
+                j = ids.index(p)
+                if ids[k] not in successors[j]:
+                    successors[j].append(ids[k])
+    if rebuilt:
+        notes.append(f"connectivity rebuilt from geometry for {rebuilt} lanes")
+    index = {lane_id: k for k, lane_id in enumerate(ids)}
+    predecessors: List[List[int]] = [[] for _ in range(n)]
+    for k, succ in enumerate(successors):
+        for s in succ:
+            predecessors[index[s]].append(k)
+
+    # connectors
+    lengths = np.array([geometry.arc_length(line)[-1] for line in lines])
+    is_connector = np.zeros(n, dtype=bool)
+    for k, record in enumerate(lanes):
+        if record.is_connector is not None:
+            is_connector[k] = record.is_connector
+            continue
+        fork = any(len(successors[p]) > 1 for p in predecessors[k])
+        merge = len(predecessors[k]) > 1
+        is_connector[k] = (fork or merge) and lengths[k] <= config.max_connector_length_m
+    for lane_id in extras.light_lanes:
+        if lane_id in index:
+            is_connector[index[lane_id]] = True
+
+    # roadblocks: same-direction side-by-side lanes (not connectors)
+    parent = list(range(n))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    def union(a: int, b: int) -> None:
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+
+    given_neighbors = any(r.neighbors is not None for r in lanes)
+    if given_neighbors:
+        for k, record in enumerate(lanes):
+            for other in record.neighbors or ():
+                if other in index and is_connector[k] == is_connector[index[other]]:
+                    union(k, index[other])
+    else:
+        polygons = shapely.polygons([shapely.linearrings(r) for r in rings])
+        tree = shapely.STRtree(polygons)
+        pairs = tree.query(polygons, predicate="dwithin", distance=config.neighbor_gap_m)
+        mid_heading = np.array([geometry.headings(line)[len(line) // 2] for line in lines])
+        boundaries = shapely.boundary(polygons)
+        for a, b in pairs.T:
+            if a >= b or is_connector[a] != is_connector[b] or is_connector[a]:
+                continue
+            if abs(np.angle(np.exp(1j * (mid_heading[a] - mid_heading[b])))) > config.neighbor_heading_rad:
+                continue
+            if ids[b] in successors[a] or ids[a] in successors[b]:
+                continue
+            shared = shapely.intersection(shapely.buffer(boundaries[a], config.neighbor_gap_m), boundaries[b]).length
+            if shared >= config.min_shared_length_m:
+                union(int(a), int(b))
+        notes.append("roadblocks grouped from lane geometry (the source gives no neighbours)")
+    group = [find(k) for k in range(n)]
+    lane_roadblock = {k: f"rb_{ids[group[k]]}" for k in range(n) if not is_connector[k]}
+    roadblock_ids: List[str] = []
+    for k in range(n):
+        if not is_connector[k]:
+            roadblock_ids.append(lane_roadblock[k])
+            continue
+        before = sorted({lane_roadblock.get(p, f"c_{ids[p]}") for p in predecessors[k]})
+        after = sorted({lane_roadblock.get(index[s], f"c_{s}") for s in successors[k]})
+        roadblock_ids.append(f"{'+'.join(before) or 'start'}->{'+'.join(after) or 'end'}")
+
+    lane_set = LaneSet(
+        ids=tuple(ids),
+        centerlines=PolylineSet.from_arrays(lines),
+        traffic_light=np.full(n, int(TrafficLightStatus.UNKNOWN)),
+        on_route=np.zeros(n, dtype=bool),
+        is_connector=is_connector,
+        speed_limit_mps=np.array([r.speed_limit_mps for r in lanes], dtype=np.float64),
+        roadblock_ids=tuple(roadblock_ids),
+        polygons=PolylineSet.from_arrays(rings),
+        successor_ids=tuple(tuple(s) for s in successors),
+    )
+    stop_pairs = [(ring, lane) for ring, lane in zip(extras.stop_lines, extras.stop_line_lanes) if lane in index]
+    scenario_map = ScenarioMap(
+        lanes=lane_set,
+        left_boundaries=PolylineSet.from_arrays(lefts),
+        right_boundaries=PolylineSet.from_arrays(rights),
+        widths_m=np.array(widths, dtype=np.float64),
+        light_lanes=tuple(lane for lane in dict.fromkeys(extras.light_lanes) if lane in index),
+        crosswalks=PolylineSet.from_arrays([r for r in (_valid_ring(c) for c in extras.crosswalks) if r is not None]),
+        carparks=PolylineSet.from_arrays([r for r in (_valid_ring(c) for c in extras.carparks) if r is not None]),
+        stop_lines=PolylineSet.from_arrays([ring for ring, _ in stop_pairs]),
+        stop_line_lanes=tuple(lane for _, lane in stop_pairs),
+    )
+    return scenario_map, notes
+
+
+def lane_index_of_poses(
+    scenario_map: ScenarioMap, pose: np.ndarray, max_distance_m: float = 3.0, max_heading_rad: float = np.pi / 3
+) -> np.ndarray:
+    """``(T,)`` the lane element each pose ``(T, 3)`` drives on (-1: none): among centre lines within
+    ``max_distance_m`` whose local heading is within ``max_heading_rad`` of the pose's, the nearest one."""
+    lanes = scenario_map.lanes
+    points = lanes.centerlines.points_xy
+    element = lanes.centerlines.element_index
+    heading = _point_headings(lanes.centerlines)
+    out = np.full(len(pose), -1, dtype=np.int64)
+    tree = shapely.STRtree(shapely.points(points))
+    query = shapely.points(pose[:, :2])
+    pairs = tree.query(query, predicate="dwithin", distance=max_distance_m)
+    if pairs.size == 0:
+        return out
+    t, p = pairs
+    d = np.linalg.norm(points[p] - pose[t, :2], axis=1)
+    dh = np.abs(np.angle(np.exp(1j * (heading[p] - pose[t, 2]))))
+    ok = dh <= max_heading_rad
+    t, p, d = t[ok], p[ok], d[ok]
+    order = np.lexsort((d, t))
+    t, p = t[order], p[order]
+    first = np.concatenate([[True], t[1:] != t[:-1]]) if len(t) else np.zeros(0, bool)
+    out[t[first]] = element[p[first]]
+    return out
+
+
+def _point_headings(lines: PolylineSet) -> np.ndarray:
+    out = np.zeros(len(lines.points_xy))
+    for k in range(len(lines)):
+        a, b = lines.starts[k], lines.starts[k + 1]
+        out[a:b] = geometry.headings(lines.points_xy[a:b]) if b - a >= 2 else 0.0
+    return out
+
+
+def lane_successors(scenario_map: ScenarioMap) -> Dict[str, Tuple[str, ...]]:
+    lanes = scenario_map.lanes
+    return dict(zip(lanes.ids, lanes.successor_ids or tuple(() for _ in lanes.ids)))
