@@ -4,6 +4,7 @@ te-planner simulate --suite synth14 --challenge all --planner te_planner --scena
 te-planner simulate --suite reallogs --data DIR [DIR ...] --planner te_planner --preset synth14 --out DIR
 te-planner render --type waiting_for_pedestrian_to_cross --seed 0 --out DIR [--gif]
 te-planner nuplan --challenge all --planner te_gameformer --out DIR [HYDRA_OVERRIDE ...]   (needs nuplan-devkit)
+te-planner nuplan --scenario-builder reallogs --data DIR --planner te_gameformer_synth14 --out DIR   (recorded logs)
 te-planner crosscheck DIR [--planner NAME]   (our metrics on nuPlan's own simulation logs, next to nuPlan's scores)
 te-planner dataset --out DIR [--seeds 1000 30] [--stride 5]   (Synth14 training samples, GameFormer-Planner's layout)
 te-planner nuplan-dataset --scenario-builder nuplan --scenario-filter F --out DIR [OVERRIDE ...]   (needs the devkit)
@@ -115,6 +116,14 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _open_loop_future(args: argparse.Namespace) -> List[str]:
+    """nuPlan's open-loop metrics compare 8 s of the expert after the last sampled frame: recorded-log windows of
+    ``open_loop_boxes`` must have it (unless the user set ``min_future_s`` himself)."""
+    if args.scenario_builder != "reallogs" or any("min_future_s" in o for o in args.overrides):
+        return []
+    return ["scenario_builder.min_future_s=8.0"]
+
+
 def _nuplan(args: argparse.Namespace) -> int:
     """nuPlan's run_simulation with this package's configs, one call per challenge (outputs under <out>/<challenge>:
     nuPlan's aggregator only scores metric files whose path names the challenge)."""
@@ -126,8 +135,16 @@ def _nuplan(args: argparse.Namespace) -> int:
 
     challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
     env = dict(os.environ)
-    if args.scenario_builder == "synth14":
+    if args.scenario_builder in ("synth14", "reallogs"):
         env["NUPLAN_SIMULATION_ALLOW_ANY_BUILDER"] = "1"  # nuPlan refuses other builders without it
+    scenario_filter = args.scenario_filter
+    if scenario_filter is None:
+        scenario_filter = "reallogs" if args.scenario_builder == "reallogs" else "synth14"
+    overrides = list(args.overrides)
+    if args.data:
+        if args.scenario_builder != "reallogs":
+            raise SystemExit("--data is for --scenario-builder reallogs")
+        overrides.append(f"scenario_builder.data_root='{','.join(os.path.abspath(p) for p in args.data)}'")
     status = 0
     for challenge in challenges:
         command = simulation_command(
@@ -135,8 +152,8 @@ def _nuplan(args: argparse.Namespace) -> int:
             planner=args.planner,
             output_dir=os.path.abspath(os.path.join(args.out, challenge)),
             scenario_builder=args.scenario_builder,
-            scenario_filter=args.scenario_filter,
-            overrides=args.overrides,
+            scenario_filter=scenario_filter,
+            overrides=overrides + (_open_loop_future(args) if challenge == "open_loop_boxes" else []),
         )
         print(" ".join(shlex.quote(part) for part in command), flush=True)
         if not args.dry_run:
@@ -449,8 +466,17 @@ def build_parser() -> argparse.ArgumentParser:
     nup = sub.add_parser("nuplan", help="nuPlan's run_simulation with planner=te_gameformer (needs nuplan-devkit)")
     nup.add_argument("--challenge", default="all", choices=["all", *CHALLENGES])
     nup.add_argument("--planner", default="te_gameformer", help="a config/planner preset, or [a,b] for several")
-    nup.add_argument("--scenario-builder", default="synth14", help="synth14, or nuPlan's (e.g. nuplan) for real data")
-    nup.add_argument("--scenario-filter", default="synth14")
+    nup.add_argument(
+        "--scenario-builder",
+        default="synth14",
+        help="synth14, reallogs (recorded logs, with --data), or nuPlan's (e.g. nuplan) for nuPlan's own data",
+    )
+    nup.add_argument(
+        "--scenario-filter", default=None, help="default: synth14, or reallogs for --scenario-builder reallogs"
+    )
+    nup.add_argument(
+        "--data", nargs="+", default=None, metavar="PATH", help="--scenario-builder reallogs: folders of recorded logs"
+    )
     nup.add_argument("--out", default="results/nuplan")
     nup.add_argument("--dry-run", action="store_true", help="print the command lines only")
     nup.add_argument("overrides", nargs="*", help="further Hydra overrides, e.g. worker=sequential")

@@ -174,9 +174,8 @@ class Synth14Scenario(AbstractScenario):
     def _future_steps(self, iteration: int, time_horizon: float, num_samples: Optional[int]) -> List[int]:
         indices = sample_indices_with_time_horizon(_num_samples(num_samples, time_horizon), time_horizon, DT_S)
         step = self._step(iteration)
-        if step + indices[-1] >= len(self._scenario.time_s):
-            raise ValueError(f"{time_horizon} s of future is more than the log of {self.token} holds")
-        return [step + i for i in indices]
+        # as nuPlan's database query: a log that ends sooner gives the samples it has (Synth14 logs run 8 s on)
+        return [step + i for i in indices if step + i < len(self._scenario.time_s)]
 
     def _past_steps(self, iteration: int, time_horizon: float, num_samples: Optional[int]) -> List[int]:
         indices = sample_indices_with_time_horizon(_num_samples(num_samples, time_horizon), time_horizon, DT_S)
@@ -369,3 +368,107 @@ class Synth14ScenarioBuilder(AbstractScenarioBuilder):
         """Not available: every Synth14 scenario has a map of its own (``scenario.map_api``), so a map name alone
         (all are served as :data:`.gpkg.LOCATION`) does not identify one. Only nuBoard asks for it."""
         raise NotImplementedError("Synth14 maps are per scenario: use scenario.map_api")
+
+
+def nuplan_safe_name(token: str) -> str:
+    """A recorded-log token (``<source>/<file>/<ego>/<start>``) as nuPlan names scenarios and logs in file paths."""
+    return token.replace("/", "__")
+
+
+class RecordedLogScenario(Synth14Scenario):
+    """A recorded-log scenario (:mod:`nuplan_te_planner.reallogs`) behind nuPlan's interface: the Synth14 scenario
+    class over the log's window, named for nuPlan's output paths (``/`` -> ``__``); ``log_name`` is the log file."""
+
+    @property
+    def token(self) -> str:
+        return nuplan_safe_name(self._scenario.token)
+
+    @property
+    def log_name(self) -> str:
+        return nuplan_safe_name("/".join(self._scenario.token.split("/")[:2]))
+
+    @property
+    def scenario_name(self) -> str:
+        return self.token
+
+
+class RealLogScenarioBuilder(AbstractScenarioBuilder):
+    """nuPlan scenario builder over recorded logs (``scenario_builder=reallogs``): ScenarioNet descriptions and
+    CommonRoad files under ``data_root`` (folders searched recursively; several roots separated by commas or given
+    as a list), cut into windows as ``te-planner simulate --suite reallogs`` cuts them, each log's map exported to a
+    GeoPackage under ``maps_root``.
+
+    The scenario filter's ``scenario_types`` (sources: ``nuscenes``, ``waymo``, ``ngsim``, ...), ``log_names``
+    (``<source>__<file stem>``), ``scenario_tokens`` (``<source>__<file>__<ego>__<start>``) and
+    ``limit_total_scenarios`` are honoured.
+
+    :param egos_per_log: scenarios per log file (:class:`~nuplan_te_planner.reallogs.WindowConfig`).
+    :param min_future_s: the expert's log after the last iteration that a window must have: 0.5 s for the
+        closed-loop challenges (nuPlan's log replay reads 0.5 s ahead), 8 s for ``open_loop_boxes`` (its metrics
+        compare 8 s after the last sampled frame; ``te-planner nuplan`` sets it). A window of a log that ends
+        sooner is cut shorter or not at all.
+    """
+
+    def __init__(
+        self,
+        data_root,
+        maps_root: str,
+        egos_per_log: int = 1,
+        min_future_s: float = 0.5,
+        vehicle_parameters: Optional[VehicleParameters] = None,
+    ) -> None:
+        roots = data_root if isinstance(data_root, (list, tuple)) else str(data_root).split(",")
+        self._roots = [os.path.abspath(os.path.expanduser(str(r).strip())) for r in roots if str(r).strip()]
+        if not self._roots:
+            raise ValueError("scenario_builder.data_root names no folder of recorded logs")
+        self._maps_root = os.path.abspath(os.path.expanduser(str(maps_root)))
+        self._egos_per_log = int(egos_per_log)
+        self._min_future_steps = max(int(round(float(min_future_s) / DT_S)), 1)
+        self._vehicle = vehicle_parameters or get_pacifica_parameters()
+
+    @classmethod
+    def get_scenario_type(cls) -> Type[AbstractScenario]:
+        return RecordedLogScenario
+
+    def get_scenarios(self, scenario_filter: ScenarioFilter, worker: WorkerPool) -> List[AbstractScenario]:
+        import dataclasses
+        import logging
+
+        from nuplan_te_planner.reallogs import WindowConfig, load_suite, log_scenarios
+
+        window = WindowConfig(egos_per_log=self._egos_per_log)
+        if self._min_future_steps > window.min_future_steps:
+            window = dataclasses.replace(window, min_future_steps=self._min_future_steps)
+        entries, skipped = load_suite(self._roots, window)
+        for skip in skipped:
+            logging.getLogger(__name__).warning("recorded log skipped: %s: %s", skip.path, skip.reason)
+        tokens = {str(t[-1] if not isinstance(t, str) else t) for t in scenario_filter.scenario_tokens or ()}
+        types = set(scenario_filter.scenario_types or ())
+        logs = set(scenario_filter.log_names or ())
+        chosen = []
+        for path, index, token in entries:
+            name = nuplan_safe_name(token)
+            if tokens and name not in tokens and token not in tokens:
+                continue
+            if types and token.split("/")[0] not in types:
+                continue
+            if logs and nuplan_safe_name("/".join(token.split("/")[:2])) not in logs:
+                continue
+            chosen.append((path, index))
+        limit = scenario_filter.limit_total_scenarios
+        if limit is not None:
+            count = int(limit * len(chosen)) if isinstance(limit, float) and limit <= 1.0 else int(limit)
+            chosen = chosen[: max(count, 0)]
+        exports: dict = {}
+        out = []
+        for path, index in chosen:
+            scenario = log_scenarios(path, window)[0][index]
+            if path not in exports:
+                folder = nuplan_safe_name("/".join(scenario.token.split("/")[:2]))
+                exports[path] = write_map(scenario.map, os.path.join(self._maps_root, folder))
+            out.append(RecordedLogScenario(scenario, exports[path], self._vehicle))
+        return out
+
+    def get_map_factory(self) -> AbstractMapFactory:
+        """Not available: each recorded log has a map of its own (``scenario.map_api``)."""
+        raise NotImplementedError("recorded-log maps are per log: use scenario.map_api")

@@ -14,7 +14,8 @@ connectivity, some not; none gives nuPlan's roadblocks (lane groups). What is mi
   roadblocks it joins (``<from>-><to>``), as nuPlan groups lane connectors.
 * **Connectors** (lanes inside intersections): the source's flag where it has one; otherwise a lane is a connector
   when it leaves a fork (its predecessor has several successors) or ends a merge (it has several predecessors) and
-  is short (at most ``max_connector_length_m``).
+  is short (at most ``max_connector_length_m``). As in nuPlan, a connector leaves a lane and enters a lane: one that
+  starts or ends nowhere (the map's border) or at another connector is kept as a lane.
 
 Everything here is in the log's global frame, metres, radians.
 """
@@ -219,6 +220,27 @@ def build_map(
     for lane_id in extras.light_lanes:
         if lane_id in index:
             is_connector[index[lane_id]] = True
+    # nuPlan's topology: a connector joins lanes (it leaves one and enters one); one that starts or ends nowhere, or
+    # at another connector, is a lane (repeated until none changes: a demoted connector can make its neighbour valid)
+    demoted = 0
+    for _ in range(n):
+        invalid = [
+            k
+            for k in np.flatnonzero(is_connector)
+            if not predecessors[k]
+            or not successors[k]
+            or any(is_connector[p] for p in predecessors[k])
+            or any(is_connector[index[x]] for x in successors[k])
+        ]
+        if not invalid:
+            break
+        # demote the ones at the chain ends first (no predecessor or no successor), else all
+        ends = [k for k in invalid if not predecessors[k] or not successors[k]]
+        for k in ends or invalid:
+            is_connector[k] = False
+            demoted += 1
+    if demoted:
+        notes.append(f"{demoted} connectors that do not join two lanes kept as lanes")
 
     # roadblocks: same-direction side-by-side lanes (not connectors)
     parent = list(range(n))

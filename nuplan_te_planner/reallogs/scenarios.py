@@ -1,9 +1,10 @@
 """Scenario windows cut from a :class:`~.log.RecordedLog`: the same :class:`~nuplan_te_planner.scenarios.scenario.
 Scenario` type Synth14 generates, so both runners, the renderer and the training exporter take them as they are.
 
-A window is ``past`` steps of history (3 s where the log has them, at least 2 s: what a Scene and nuPlan's history
-buffer read), the simulated ``duration`` and the expert's ``future`` after it (8 s where the log has them; nuPlan's
-open-loop metrics compare at 3, 5 and 8 s, and a shorter future is compared over the part that exists). Real logs are
+A window is ``past`` steps of history (3 s where the log has them, at least 2.2 s: what a Scene and nuPlan's history
+buffer read), the simulated ``duration`` and the expert's ``future`` after it (8 s where the log has them, at least
+0.5 s; nuPlan's open-loop metrics compare at 3, 5 and 8 s, and a shorter future is compared over the part that
+exists, the missing seconds holding the last compared error). Real logs are
 shorter than nuPlan's 15 s scenarios (nuScenes and Waymo 20 s, the NGSIM scenarios 1-17 s), so the duration comes
 first: up to :attr:`WindowConfig.preferred_duration_steps`, then the future, then up to 15 s of duration.
 
@@ -53,6 +54,7 @@ class WindowConfig:
     preferred_duration_steps: int = 80
     max_duration_steps: int = 150
     future_steps: int = 80
+    min_future_steps: int = 5  # nuPlan's log replay (16 poses over 8 s) reads 0.5 s after each iteration
     egos_per_log: int = 1
     min_ego_travel_m: float = 5.0
     route_extension_m: float = 150.0
@@ -89,12 +91,13 @@ def _spans(observed: np.ndarray) -> Tuple[int, int]:
 def window_of(first: int, last: int, config: WindowConfig) -> Optional[Tuple[int, int, int]]:
     """(start step, duration, future) for an ego observed over ``first .. last``; None when too short."""
     available = last - first
-    past = min(config.past_steps, available - config.min_duration_steps)
+    past = min(config.past_steps, available - config.min_duration_steps - config.min_future_steps)
     if past < config.min_past_steps:
         return None
     remaining = available - past
     duration = min(
-        config.max_duration_steps, max(min(config.preferred_duration_steps, remaining), remaining - config.future_steps)
+        config.max_duration_steps,
+        max(min(config.preferred_duration_steps, remaining - config.min_future_steps), remaining - config.future_steps),
     )
     future = min(config.future_steps, remaining - duration)
     return first + past, duration, future
@@ -323,7 +326,7 @@ def scenarios_of_log(
     candidates = ego_candidates(log, config)
     if not candidates:
         longest = max((_spans(log.tracks.observed[:, k]) for k in range(len(log.tracks))), key=lambda s: s[1] - s[0])
-        needed = (config.min_past_steps + config.min_duration_steps) * DT_S
+        needed = (config.min_past_steps + config.min_duration_steps + config.min_future_steps) * DT_S
         skipped.append(
             SkippedWindow(
                 log.path,
