@@ -3,6 +3,7 @@
 te-planner simulate --suite synth14 --challenge all --planner te_planner --scenarios-per-type 1 --seed 0 --out DIR
 te-planner simulate --suite reallogs --data DIR [DIR ...] --planner te_planner --preset synth14 --out DIR
 te-planner render --type waiting_for_pedestrian_to_cross --seed 0 --out DIR [--gif]
+te-planner render --data LOG_FILE [--index K] --out DIR   (a recorded-log scenario)
 te-planner nuplan --challenge all --planner te_gameformer --out DIR [HYDRA_OVERRIDE ...]   (needs nuplan-devkit)
 te-planner nuplan --scenario-builder reallogs --data DIR --planner te_gameformer_synth14 --out DIR   (recorded logs)
 te-planner crosscheck DIR [--planner NAME]   (our metrics on nuPlan's own simulation logs, next to nuPlan's scores)
@@ -109,8 +110,20 @@ def _render(args: argparse.Namespace) -> int:
     from nuplan_te_planner.scenarios.families import generate
     from nuplan_te_planner.viz.bev import record_run, render
 
+    if args.data:
+        from nuplan_te_planner.reallogs import WindowConfig, log_scenarios
+
+        scenarios, skipped = log_scenarios(args.data, WindowConfig(egos_per_log=args.index + 1))
+        if len(scenarios) <= args.index:
+            reasons = "; ".join(s.reason for s in skipped) or f"it has {len(scenarios)} scenarios"
+            raise SystemExit(f"{args.data}: no scenario {args.index} ({reasons})")
+        scenario = scenarios[args.index]
+    elif args.type:
+        scenario = generate(args.type, args.seed)
+    else:
+        raise SystemExit("render needs --type (a Synth14 scenario type) or --data (a recorded log file)")
     planner = _planner_spec(args).build()
-    recorded = record_run(generate(args.type, args.seed), planner, args.challenge)
+    recorded = record_run(scenario, planner, args.challenge)
     for path in render(recorded, args.out, every_s=args.every, gif=args.gif):
         print(path)
     return 0
@@ -455,7 +468,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--quiet", action="store_true")
     sim.set_defaults(func=_simulate)
     ren = sub.add_parser("render", help="draw a TE-planner run: bird's-eye frames, TE per game level, optional GIF")
-    ren.add_argument("--type", required=True)
+    ren.add_argument("--type", default=None, help="a Synth14 scenario type")
+    ren.add_argument("--data", default=None, metavar="FILE", help="a recorded log file instead (.pkl / .xml)")
+    ren.add_argument("--index", type=int, default=0, help="--data: which of the file's scenarios (egos) to draw")
     ren.add_argument("--seed", type=int, default=0)
     ren.add_argument("--challenge", default="closed_loop_nonreactive_agents", choices=list(CHALLENGES[1:]))
     _add_planner_options(ren)

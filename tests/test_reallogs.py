@@ -164,11 +164,21 @@ def _waymo_like(tmp_path):
             "type": "LANE_SURFACE_STREET",
             "polyline": lane(40, 120, 0),
             "entry_lanes": [1],
-            "exit_lanes": [],
+            "exit_lanes": [4],
             "left_neighbor": [],
             "right_neighbor": [],
             "width": np.full((21, 2), 1.75),
             "interpolating": True,
+        },
+        "4": {
+            "type": "LANE_SURFACE_STREET",
+            "polyline": lane(120, 200, 0),
+            "entry_lanes": [2],
+            "exit_lanes": [],
+            "left_neighbor": [],
+            "right_neighbor": [],
+            "width": np.full((21, 2), 1.75),
+            "interpolating": False,
         },
         "3": {
             "type": "LANE_SURFACE_STREET",
@@ -208,7 +218,7 @@ def test_waymo_style_connectivity_neighbours_widths_and_lights(tmp_path):
     k = {lane_id: i for i, lane_id in enumerate(lanes.ids)}
     assert lanes.successor_ids[k["1"]] == ("2",)
     assert lanes.roadblock_ids[k["1"]] == lanes.roadblock_ids[k["3"]]  # same-direction neighbours: one roadblock
-    assert lanes.is_connector[k["2"]] and not lanes.is_connector[k["1"]]
+    assert lanes.is_connector[k["2"]] and not lanes.is_connector[k["1"]]  # interpolating, joins lanes 1 and 4
     assert abs(lanes.speed_limit_mps[k["1"]] - 30 * 0.44704) < 1e-6
     assert log.lights["2"][0] == TrafficLightStatus.GREEN and log.lights["2"][-1] == TrafficLightStatus.RED
     assert len(log.map.crosswalks) == 1
@@ -220,6 +230,16 @@ def test_waymo_style_connectivity_neighbours_widths_and_lights(tmp_path):
     assert scenario.token == "waymo/sd_waymo_test/7/30"
     assert scenario.route_roadblock_ids[0] == lanes.roadblock_ids[k["1"]]
     assert lanes.roadblock_ids[k["2"]] in scenario.route_roadblock_ids
+
+
+def test_a_connector_that_ends_nowhere_is_a_lane(tmp_path):
+    data = load_pickle(_waymo_like(tmp_path))
+    del data["map_features"]["4"]
+    data["map_features"]["2"]["exit_lanes"] = []
+    (tmp_path / "deadend.pkl").write_bytes(pickle.dumps(data))
+    log = import_log(str(tmp_path / "deadend.pkl"))
+    assert not log.map.lanes.is_connector[log.map.lanes.ids.index("2")]
+    assert any("kept as lanes" in note for note in log.notes)
 
 
 def test_scene_without_lanes_and_ego_leaving_the_map(tmp_path):

@@ -13,6 +13,7 @@ by the user next to the devkit: ``pip install --no-deps -e <tuplan_garage checko
 is a dependency of this package and no code of theirs is part of it. Example::
 
     python -m nuplan_te_planner.devkit.pdm_closed_bench --out results/pdm_side_by_side
+    python -m nuplan_te_planner.devkit.pdm_closed_bench --data ../shared/reallogs --out results/pdm_reallogs
 
 Step figures: per simulation nuPlan keeps the median of its steps' ``compute_trajectory`` time; the table gives the
 median and the 90th percentile of those per-simulation medians over the scenarios, and the mean of the per-simulation
@@ -49,6 +50,8 @@ def side_by_side_command(
     workers: int,
     torch_threads: int,
     overrides: Sequence[str] = (),
+    scenario_builder: str = "synth14",
+    scenario_filter: str = "synth14",
 ) -> List[str]:
     """The ``run_simulation`` argv that runs the TE preset and PDM-Closed on the same scenarios and workers; the
     output goes to ``<out>/<challenge>`` (nuPlan's aggregator only scores metric files whose path names it)."""
@@ -61,6 +64,8 @@ def side_by_side_command(
         challenge,
         planner=f"[{te_planner},{PDM_CLOSED}]",
         output_dir=os.path.abspath(os.path.join(out, challenge)),
+        scenario_builder=scenario_builder,
+        scenario_filter=scenario_filter,
         overrides=[*worker, f"planner.{te_planner}.torch_threads={torch_threads}", *overrides],
         extra_search_path=TUPLAN_GARAGE_SEARCH_PATH,
     )
@@ -116,11 +121,31 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="nuPlan's thread-pool workers (1: sequential)")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads of the TE planner")
     parser.add_argument("--read-only", action="store_true", help="only read the results of an earlier run")
+    parser.add_argument(
+        "--data",
+        nargs="+",
+        default=None,
+        metavar="PATH",
+        help="recorded logs (ScenarioNet / CommonRoad files or folders) instead of Synth14: scenario_builder=reallogs",
+    )
     parser.add_argument("overrides", nargs="*", help="further Hydra overrides, verbatim")
     args = parser.parse_args(argv)
     if not args.read_only:
+        builder, scenario_filter, overrides = "synth14", "synth14", list(args.overrides)
+        if args.data:
+            builder = scenario_filter = "reallogs"
+            overrides.append(f"scenario_builder.data_root='{','.join(os.path.abspath(p) for p in args.data)}'")
+            if args.challenge == "open_loop_boxes":
+                overrides.append("scenario_builder.min_future_s=8.0")
         command = side_by_side_command(
-            args.out, args.challenge, args.te_planner, args.workers, args.torch_threads, args.overrides
+            args.out,
+            args.challenge,
+            args.te_planner,
+            args.workers,
+            args.torch_threads,
+            overrides,
+            scenario_builder=builder,
+            scenario_filter=scenario_filter,
         )
         env = dict(os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1")
         for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):  # one BLAS thread per worker

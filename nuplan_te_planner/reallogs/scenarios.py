@@ -15,7 +15,8 @@ first: up to :attr:`WindowConfig.preferred_duration_steps`, then the future, the
 * **Route**: the lanes the ego's logged poses drive on (nearest centre line with a matching heading), their
   roadblocks in order, extended past the log's end along the best-aligned successors for ``route_extension_m``.
 * **Reactive agents** (``closed_loop_reactive_agents``): vehicles observed at the window's start follow their logged
-  path with the traffic model (IDM, red lights); everybody else (pedestrians, cyclists, static objects, vehicles
+  path with the traffic model (IDM, red lights), their logged speed of each step as the IDM's desired speed (they
+  drive as they did unless someone is in their way); everybody else (pedestrians, cyclists, static objects, vehicles
   that appear later) replays the log, as nuPlan's IDM agents do with their open-loop detection types.
 * **Token**: ``<source>/<file stem>/<ego track>/<start step>``, stable across runs; ``scenario_type`` is the source.
 """
@@ -36,12 +37,13 @@ from nuplan_te_planner.reallogs.lane_graph import lane_index_of_poses
 from nuplan_te_planner.reallogs.log import DT_S, RecordedLog
 from nuplan_te_planner.scenarios import geometry
 from nuplan_te_planner.scenarios.scenario import EgoLog, Scenario
-from nuplan_te_planner.scenarios.traffic import Actor
+from nuplan_te_planner.scenarios.traffic import Actor, IDMParameters
 from nuplan_te_planner.scene import AgentsHistory, AgentType
 
 logger = logging.getLogger(__name__)
 
 MAX_STEERING_RAD = np.pi / 3  # nuPlan's kinematic bicycle's steering bound
+PATH_SMOOTHING_M = 8.0  # moving-average window of the reactive agents' logged paths [m]
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,9 @@ class WindowConfig:
     route_extension_m: float = 150.0
     ego_lane_distance_m: float = 3.0
     smoothing_window_steps: int = 21
+    # reactive agents' car following: recorded traffic keeps shorter gaps than Synth14's IDM defaults (1.2 s, 2 m)
+    reactive_time_headway_s: float = 0.5
+    reactive_min_gap_m: float = 1.0
     max_off_map_m: float = 0.5
 
 
@@ -224,6 +229,8 @@ def _actors(log: RecordedLog, agents: AgentsHistory, start: int) -> Tuple[Tuple[
         if len(path) < 2 or geometry.arc_length(path)[-1] < 1.0:
             actors.append(Actor(kind, agents.pose[start, k, :2][None], length, width, static=True))
             continue
+        # a tracked box jitters by decimetres: unsmoothed, its path's curvature would cap the traffic model's speed
+        path = geometry.smooth(path, PATH_SMOOTHING_M)
         actors.append(
             Actor(
                 kind,
@@ -232,6 +239,7 @@ def _actors(log: RecordedLog, agents: AgentsHistory, start: int) -> Tuple[Tuple[
                 width,
                 speed_mps=float(speed[start, k]),
                 desired_speed_mps=float(max(np.max(speed[seen, k]), 1.0)),
+                speed_profile_mps=speed[start:, k].copy(),
                 light_stops=_light_stops(path, log),
             )
         )
@@ -314,6 +322,7 @@ def cut_scenario(
         duration_steps=duration,
         traffic_start_step=start_in_window,
         replayed_agents=replayed,
+        traffic_idm=IDMParameters(time_headway_s=config.reactive_time_headway_s, min_gap_m=config.reactive_min_gap_m),
     )
 
 

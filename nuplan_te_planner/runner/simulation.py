@@ -24,7 +24,7 @@ from nuplan_te_planner.control import PACIFICA, EgoDynamicState, Rollout, simula
 from nuplan_te_planner.planner import PlannedTrajectory
 from nuplan_te_planner.runner.planners import RunnerPlanner
 from nuplan_te_planner.scenarios.scenario import DT_S, HISTORY_STEPS, Scenario
-from nuplan_te_planner.scenarios.traffic import TrafficSimulation
+from nuplan_te_planner.scenarios.traffic import IDMParameters, TrafficSimulation
 from nuplan_te_planner.scene import AgentsHistory, EgoHistory
 
 logger = logging.getLogger(__name__)
@@ -169,7 +169,13 @@ def _closed_loop(scenario: Scenario, planner: RunnerPlanner, reactive: bool) -> 
     if reactive:
         t0 = scenario.traffic_start_step
         lights = {lane: states[t0:] for lane, states in scenario.lights.items()}
-        traffic = TrafficSimulation((scenario.ego_actor, *scenario.agent_actors), DT_S, lights, external_index=0)
+        traffic = TrafficSimulation(
+            (scenario.ego_actor, *scenario.agent_actors),
+            DT_S,
+            lights,
+            scenario.traffic_idm or IDMParameters(),
+            external_index=0,
+        )
         replayed = np.asarray(scenario.replayed_agents, dtype=np.int64)
         for k in range(t0, s):  # replay the past with the expert as the external actor
             _replay(traffic, replayed, agent_pose, agent_speed, agents.observed, k)

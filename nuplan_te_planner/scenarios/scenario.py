@@ -52,6 +52,7 @@ class Scenario:
         replay the traffic model from there, with the expert driving the ego).
     :param replayed_agents: indices of the agents that replay the log in reactive runs instead of reacting
         (recorded logs: pedestrians, static objects, vehicles that appear after the start).
+    :param traffic_idm: the traffic model's settings for reactive runs (None: the defaults, :class:`IDMParameters`).
     """
 
     token: str
@@ -69,6 +70,7 @@ class Scenario:
     duration_steps: int = DURATION_STEPS
     traffic_start_step: int = 0
     replayed_agents: Tuple[int, ...] = ()
+    traffic_idm: Optional[IDMParameters] = None
 
     @property
     def end_step(self) -> int:

@@ -63,6 +63,8 @@ class Actor:
     :param reactive: whether it reacts to others (pedestrians and static actors do not).
     :param center_offset_m: the path point is this far behind the box centre (1.46 m for the ego: nuPlan's expert
         drives its rear axle along the lane, as PDM's centre-line planner does).
+    :param speed_profile_mps: optional ``(S,)`` desired speed of each step from the simulation's start (a recorded
+        agent's logged speed: it drives as it did unless someone is in its way); after ``S`` steps the last value.
     """
 
     agent_type: AgentType
@@ -79,6 +81,7 @@ class Actor:
     reactive: bool = True
     static: bool = False
     center_offset_m: float = 0.0  # the path is followed by a point this far behind the box centre (the ego's rear axle)
+    speed_profile_mps: Optional[np.ndarray] = None  # desired speed per step from the start, then the last one
 
 
 @dataclass(frozen=True)
@@ -228,6 +231,16 @@ class TrafficSimulation:
         self.length = np.array([a.length_m for a in self.actors])
         self.width = np.array([a.width_m for a in self.actors])
         self.desired = np.array([max(a.desired_speed_mps, 0.1) for a in self.actors])
+        profiles = [a.speed_profile_mps for a in self.actors]
+        self.desired_profile = None  # (A, S) desired speed per step where some actor has a profile
+        if any(p is not None and len(p) for p in profiles):
+            width = max(len(p) for p in profiles if p is not None)
+            table = np.repeat(self.desired[:, None], width, axis=1)
+            for k, p in enumerate(profiles):
+                if p is not None and len(p):
+                    row = np.maximum(np.asarray(p, dtype=np.float64), 0.1)
+                    table[k] = np.concatenate([row, np.full(width - len(row), row[-1])])
+            self.desired_profile = table
         self.static = np.array([a.static or len(a.path) < 2 for a in self.actors])
         self.reactive = np.array([a.reactive and not a.static for a in self.actors])
         self.start_time = np.array([a.start_time_s for a in self.actors])
@@ -336,7 +349,10 @@ class TrafficSimulation:
             v * p.time_headway_s + v * dv / (2 * np.sqrt(p.max_acceleration_mps2 * p.comfortable_deceleration_mps2)),
         )
         interaction = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
-        desired = np.minimum(self.desired, self.paths.cap_at(self.speed_cap, self.s + self.offset))
+        wanted = self.desired
+        if self.desired_profile is not None:
+            wanted = self.desired_profile[:, min(self.step_index, self.desired_profile.shape[1] - 1)]
+        desired = np.minimum(wanted, self.paths.cap_at(self.speed_cap, self.s + self.offset))
         a = p.max_acceleration_mps2 * (1.0 - (v / np.maximum(desired, 0.1)) ** p.exponent - interaction)
         a = np.clip(a, -p.max_deceleration_mps2, p.max_acceleration_mps2)
         waiting = t < self.start_time

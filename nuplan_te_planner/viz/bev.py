@@ -159,7 +159,7 @@ def te_levels_plot(recorded: RecordedRun, path: str) -> None:
 def render(recorded: RecordedRun, out: str, every_s: float = 3.0, gif: bool = False) -> List[str]:
     """PNG frames every ``every_s`` seconds (and an optional GIF of all steps) plus the TE plot; returns the paths."""
     os.makedirs(out, exist_ok=True)
-    token = recorded.history.scenario.token
+    token = recorded.history.scenario.token.replace("/", "__")  # recorded-log tokens hold slashes
     paths = []
     stride = max(int(round(every_s / 0.1)), 1)
     for index in range(0, len(recorded.steps), stride):
