@@ -3,7 +3,7 @@ PYTHON ?= python3
 # The CPU build that installs from this machine's disk; a plain `pip install torch` would pull a multi-GB CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install test lint bench fuzz demo nuplan train
+.PHONY: install test lint bench fuzz demo nuplan train reallogs reallogs-check
 
 # A GameFormer-Planner state dict for the demo and the nuPlan runs (empty: the shipped checkpoints/synth14_gameformer.pth;
 # random: random weights)
@@ -14,6 +14,8 @@ CHECKPOINT ?=
 DEMO_OPTIONS ?=
 # make fuzz: hypothesis's seed (another seed, other cases)
 FUZZ_SEED ?= 0
+# make reallogs / reallogs-check: the recorded logs (ScenarioNet .pkl, CommonRoad .xml; folders searched recursively)
+REALLOGS ?= ../shared/reallogs
 # make train: minutes per piece (empty: to the end); run it again to continue where it stopped
 MINUTES ?=
 TRAIN_RUN ?= results/train_synth14
@@ -42,6 +44,16 @@ bench:
 demo:
 	$(PYTHON) -m nuplan_te_planner.cli simulate --planner te_planner --scenarios-per-type 1 --seed 0 --workers 2 --preset synth14 $(DEMO_OPTIONS) --out results/demo $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 	$(PYTHON) -m nuplan_te_planner.cli render --type waiting_for_pedestrian_to_cross --seed 0 --preset synth14 $(DEMO_OPTIONS) --out results/demo/pictures $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+
+# The TE planner (shipped checkpoint, its preset) on every scenario of the recorded logs in $(REALLOGS), all three
+# challenges, leaderboards per source and per log file (results/reallogs/).
+reallogs:
+	$(PYTHON) -m nuplan_te_planner.cli simulate --suite reallogs --data $(REALLOGS) --planner te_planner --preset synth14 --workers 2 --quiet $(DEMO_OPTIONS) --out results/reallogs $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+
+# The slower check on every file of $(REALLOGS): each imports or is skipped with a reason, imports are deterministic,
+# the expert replay drives every scenario as the expert (tests/test_reallogs_full.py; make test leaves it out).
+reallogs-check:
+	TE_REALLOGS=$(abspath $(REALLOGS)) $(PYTHON) -m pytest -q tests/test_reallogs_full.py
 
 # The TE planner on Synth14 through nuPlan's own run_simulation, all three challenges (needs nuplan-devkit installed).
 nuplan:

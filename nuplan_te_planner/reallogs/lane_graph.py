@@ -242,6 +242,10 @@ def build_map(
     if demoted:
         notes.append(f"{demoted} connectors that do not join two lanes kept as lanes")
 
+    overlaps = _make_lanes_disjoint(rings, is_connector)
+    if overlaps:
+        notes.append(f"{overlaps} lane polygons cut where they overlapped an earlier lane (nuPlan's lanes are disjoint)")
+
     # roadblocks: same-direction side-by-side lanes (not connectors)
     parent = list(range(n))
 
@@ -302,6 +306,7 @@ def build_map(
         successor_ids=tuple(tuple(s) for s in successors),
     )
     stop_pairs = [(ring, lane) for ring, lane in zip(extras.stop_lines, extras.stop_line_lanes) if lane in index]
+    road_segments = _roadblock_areas(rings, roadblock_ids)
     scenario_map = ScenarioMap(
         lanes=lane_set,
         left_boundaries=PolylineSet.from_arrays(lefts),
@@ -310,10 +315,58 @@ def build_map(
         light_lanes=tuple(lane for lane in dict.fromkeys(extras.light_lanes) if lane in index),
         crosswalks=PolylineSet.from_arrays([r for r in (_valid_ring(c) for c in extras.crosswalks) if r is not None]),
         carparks=PolylineSet.from_arrays([r for r in (_valid_ring(c) for c in extras.carparks) if r is not None]),
+        road_segments=PolylineSet.from_arrays(road_segments),
         stop_lines=PolylineSet.from_arrays([ring for ring, _ in stop_pairs]),
         stop_line_lanes=tuple(lane for _, lane in stop_pairs),
     )
     return scenario_map, notes
+
+
+def _roadblock_areas(rings: List[np.ndarray], roadblock_ids: Sequence[str]) -> List[np.ndarray]:
+    """The exterior rings of each roadblock's lane polygons' union: the road segments (and junction areas) that
+    nuPlan's drivable area is made of. Recorded maps know no kerb beyond the lanes, so the drivable area is the
+    lanes' area, as the devkit-free scorer sees it (per roadblock, so that a median between two roads stays out)."""
+    members: Dict[str, List[int]] = {}
+    for k, roadblock in enumerate(roadblock_ids):
+        members.setdefault(roadblock, []).append(k)
+    out: List[np.ndarray] = []
+    for roadblock in sorted(members):
+        union = shapely.union_all([shapely.make_valid(shapely.Polygon(rings[k])) for k in members[roadblock]])
+        for part in getattr(union, "geoms", [union]):
+            if part.geom_type == "Polygon" and part.area > 0.5:
+                out.append(np.asarray(part.exterior.coords)[:-1, :2])
+    return out
+
+
+def _make_lanes_disjoint(rings: List[np.ndarray], is_connector: np.ndarray, min_overlap_m2: float = 0.05) -> int:
+    """Cut every lane's polygon (not a connector's) where it overlaps an earlier lane's, in place; returns how many
+    were cut. nuPlan's lanes never overlap (its metrics look up *the* lane under a point), recorded maps' lanes do
+    at merges and where polygons were rebuilt from widths; the union of the lanes, the drivable area, is unchanged.
+    A cut that leaves several parts keeps the largest; a lane that another covers whole keeps its polygon."""
+    lanes = np.flatnonzero(~is_connector)
+    if len(lanes) < 2:
+        return 0
+    polygons = [shapely.make_valid(shapely.Polygon(rings[k])) for k in lanes]
+    tree = shapely.STRtree(polygons)
+    pairs = tree.query(polygons, predicate="intersects")
+    earlier: Dict[int, List[int]] = {}
+    for a, b in pairs.T:
+        if b < a:
+            earlier.setdefault(int(a), []).append(int(b))
+    cut = 0
+    for a in sorted(earlier):
+        others = shapely.union_all([polygons[b] for b in earlier[a]])
+        overlap = shapely.intersection(polygons[a], others).area
+        if overlap < min_overlap_m2:
+            continue
+        rest = shapely.make_valid(shapely.difference(polygons[a], others))
+        parts = [g for g in getattr(rest, "geoms", [rest]) if g.geom_type == "Polygon" and not g.is_empty]
+        if not parts or max(g.area for g in parts) < min_overlap_m2:
+            continue
+        polygons[a] = max(parts, key=lambda g: g.area)
+        rings[lanes[a]] = np.asarray(polygons[a].exterior.coords)[:-1, :2]
+        cut += 1
+    return cut
 
 
 def lane_index_of_poses(

@@ -65,7 +65,7 @@ class WindowConfig:
     # reactive agents' car following: recorded traffic keeps shorter gaps than Synth14's IDM defaults (1.2 s, 2 m)
     reactive_time_headway_s: float = 0.5
     reactive_min_gap_m: float = 1.0
-    max_off_map_m: float = 0.5
+    max_off_map_m: float = 0.3  # nuPlan's drivable-area tolerance
 
 
 @dataclass(frozen=True)
@@ -246,6 +246,15 @@ def _actors(log: RecordedLog, agents: AgentsHistory, start: int) -> Tuple[Tuple[
     return tuple(actors), tuple(replayed)
 
 
+def _box_corners(center_pose: np.ndarray) -> np.ndarray:
+    """``(T, 4, 2)`` corners of the ego vehicle's box at box-centre poses ``(T, 3)``."""
+    c, s = np.cos(center_pose[:, 2]), np.sin(center_pose[:, 2])
+    half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [PACIFICA.length_m / 2, PACIFICA.width_m / 2]
+    x = center_pose[:, None, 0] + half[None, :, 0] * c[:, None] - half[None, :, 1] * s[:, None]
+    y = center_pose[:, None, 1] + half[None, :, 0] * s[:, None] + half[None, :, 1] * c[:, None]
+    return np.stack([x, y], axis=-1)
+
+
 def _lane_area(log: RecordedLog):
     """The union of the log's lane polygons (shapely), cached on the log."""
     cached = getattr(log, "_lane_area_cache", None)
@@ -275,12 +284,14 @@ def cut_scenario(
     route = route_of(log, ego.pose, config)
     if not route:
         raise ValueError(f"the ego {tracks.track_tokens[ego_track]} drives on no lane of the map")
-    center = PACIFICA.center_pose(ego.pose[start - lo : start - lo + duration + 1])
-    off_map = shapely.distance(_lane_area(log), shapely.points(center[:, :2])) > config.max_off_map_m
+    corners = _box_corners(PACIFICA.center_pose(ego.pose[start - lo : start - lo + duration + 1]))  # (T, 4, 2)
+    distance = shapely.distance(_lane_area(log), shapely.points(corners.reshape(-1, 2))).reshape(-1, 4)
+    off_map = (distance > config.max_off_map_m).any(axis=1)
     if off_map.any():
         when = int(np.argmax(off_map)) * DT_S
         raise ValueError(
-            f"the ego {tracks.track_tokens[ego_track]} leaves the map's lanes {when:.1f} s after the start"
+            f"the ego {tracks.track_tokens[ego_track]} leaves the map's lanes {when:.1f} s after the start "
+            "(its box, as nuPlan's drivable-area metric sees it)"
         )
     others = np.array([k for k in range(len(tracks)) if k != ego_track], dtype=np.int64)
     seen = tracks.observed[lo : hi + 1][:, others].any(axis=0) if len(others) else np.zeros(0, bool)

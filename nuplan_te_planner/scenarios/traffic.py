@@ -259,9 +259,10 @@ class TrafficSimulation:
         self.stop_actor = np.array([r[0] for r in stops], dtype=np.int64)
         self.stop_s = np.array([r[1] for r in stops], dtype=np.float64)
         self.stop_until = np.array([r[2] for r in stops], dtype=np.float64)
+        # only a lower-priority actor yields: with one priority for all (recorded logs) there is nothing to find
         zones = [
             z
-            for z in conflict_zones(self.paths, self.actors)
+            for z in (conflict_zones(self.paths, self.actors) if len(np.unique(self.priority)) > 1 else [])
             if self.priority[z[0]] < self.priority[z[1]] and self.reactive[z[0]]
         ]
         self.conflict = np.array([[z[0], z[1]] for z in zones], dtype=np.int64).reshape(-1, 2)
