@@ -244,7 +244,9 @@ def build_map(
 
     overlaps = _make_lanes_disjoint(rings, is_connector)
     if overlaps:
-        notes.append(f"{overlaps} lane polygons cut where they overlapped an earlier lane (nuPlan's lanes are disjoint)")
+        notes.append(
+            f"{overlaps} lane polygons cut where they overlapped an earlier lane (nuPlan's lanes are disjoint)"
+        )
 
     # roadblocks: same-direction side-by-side lanes (not connectors)
     parent = list(range(n))
@@ -394,6 +396,82 @@ def lane_index_of_poses(
     first = np.concatenate([[True], t[1:] != t[:-1]]) if len(t) else np.zeros(0, bool)
     out[t[first]] = element[p[first]]
     return out
+
+
+def lane_candidates_of_poses(
+    scenario_map: ScenarioMap, pose: np.ndarray, max_distance_m: float = 3.0, max_heading_rad: float = np.pi / 3
+) -> List[Dict[int, float]]:
+    """Per pose ``(T, 3)``: lane element -> distance [m] of its nearest centre-line point, for the elements within
+    ``max_distance_m`` whose local heading is within ``max_heading_rad`` of the pose's."""
+    lanes = scenario_map.lanes
+    points = lanes.centerlines.points_xy
+    element = lanes.centerlines.element_index
+    heading = _point_headings(lanes.centerlines)
+    out: List[Dict[int, float]] = [{} for _ in range(len(pose))]
+    pairs = shapely.STRtree(shapely.points(points)).query(
+        shapely.points(pose[:, :2]), predicate="dwithin", distance=max_distance_m
+    )
+    if pairs.size == 0:
+        return out
+    t, p = pairs
+    d = np.linalg.norm(points[p] - pose[t, :2], axis=1)
+    ok = np.abs(np.angle(np.exp(1j * (heading[p] - pose[t, 2])))) <= max_heading_rad
+    for ti, e, di in zip(t[ok], element[p[ok]], d[ok]):
+        if di < out[ti].get(int(e), np.inf):
+            out[ti][int(e)] = float(di)
+    return out
+
+
+def match_lanes(
+    scenario_map: ScenarioMap,
+    pose: np.ndarray,
+    max_distance_m: float = 3.0,
+    switch_cost_m: float = 0.5,
+    jump_cost_m: float = 50.0,
+) -> List[int]:
+    """The lane elements a driven path ``(T, 3)`` follows, in order: a Viterbi match over the lane graph.
+
+    Each pose may sit on any nearby lane (cost: its distance to the centre line); from one pose to the next the path
+    stays on its lane, moves to a successor (or a successor's successor: short connectors), or changes to a lane of
+    the same roadblock (each costs ``switch_cost_m``); anything else is a jump (``jump_cost_m``), taken only where the
+    map leaves no connected way. Where lanes overlap (merges, junctions) this keeps the route on one connected path
+    instead of flickering between them. Poses with no lane near are left out."""
+    lanes = scenario_map.lanes
+    candidates = [c for c in lane_candidates_of_poses(scenario_map, pose, max_distance_m) if c]
+    if not candidates:
+        return []
+    index = {lane_id: k for k, lane_id in enumerate(lanes.ids)}
+    successors = [[index[x] for x in succ if x in index] for succ in (lanes.successor_ids or [()] * len(lanes))]
+    reach = [set(s) | {y for x in s for y in successors[x]} for s in successors]
+    roadblock = lanes.roadblock_ids
+
+    def step_cost(a: int, b: int) -> float:
+        if a == b:
+            return 0.0
+        if b in reach[a] or roadblock[a] == roadblock[b]:
+            return switch_cost_m
+        return jump_cost_m
+
+    cost = dict(candidates[0])
+    back: List[Dict[int, int]] = []
+    for current in candidates[1:]:
+        new_cost, pointer = {}, {}
+        for b, distance in current.items():
+            a_best = min(cost, key=lambda a: cost[a] + step_cost(a, b))
+            new_cost[b] = cost[a_best] + step_cost(a_best, b) + distance
+            pointer[b] = a_best
+        cost = new_cost
+        back.append(pointer)
+    last = min(cost, key=cost.get)
+    path = [last]
+    for pointer in reversed(back):
+        path.append(pointer[path[-1]])
+    path.reverse()
+    sequence: List[int] = []
+    for k in path:
+        if not sequence or sequence[-1] != k:
+            sequence.append(k)
+    return sequence
 
 
 def _point_headings(lines: PolylineSet) -> np.ndarray:

@@ -12,8 +12,10 @@ first: up to :attr:`WindowConfig.preferred_duration_steps`, then the future, the
   observed without a gap over a whole window that move at least ``min_ego_travel_m``, longest first. Its rear axle
   is its box centre moved back by the ego vehicle's rear-axle offset; speeds, accelerations and headings are
   smoothed (Savitzky-Golay, 2.1 s, cubic): nuScenes' 2 Hz boxes resampled to 10 Hz move piecewise linearly.
-* **Route**: the lanes the ego's logged poses drive on (nearest centre line with a matching heading), their
-  roadblocks in order, extended past the log's end along the best-aligned successors for ``route_extension_m``.
+* **Route**: the lanes the ego's logged path follows (:func:`~.lane_graph.match_lanes`, a Viterbi match over the
+  lane graph: nearby centre lines with a matching heading, connected moves preferred), their roadblocks in order
+  (a loop back into a roadblock already passed is cut), extended past the log's end along the best-aligned
+  successors for ``route_extension_m``.
 * **Reactive agents** (``closed_loop_reactive_agents``): vehicles observed at the window's start follow their logged
   path with the traffic model (IDM, red lights), their logged speed of each step as the IDM's desired speed (they
   drive as they did unless someone is in their way); everybody else (pedestrians, cyclists, static objects, vehicles
@@ -33,7 +35,7 @@ import shapely
 from scipy.signal import savgol_filter
 
 from nuplan_te_planner.control import PACIFICA
-from nuplan_te_planner.reallogs.lane_graph import lane_index_of_poses
+from nuplan_te_planner.reallogs.lane_graph import match_lanes
 from nuplan_te_planner.reallogs.log import DT_S, RecordedLog
 from nuplan_te_planner.scenarios import geometry
 from nuplan_te_planner.scenarios.scenario import EgoLog, Scenario
@@ -61,6 +63,7 @@ class WindowConfig:
     min_ego_travel_m: float = 5.0
     route_extension_m: float = 150.0
     ego_lane_distance_m: float = 3.0
+    route_pose_stride: int = 5  # every 0.5 s of the logged path is matched to the lanes
     smoothing_window_steps: int = 21
     # reactive agents' car following: recorded traffic keeps shorter gaps than Synth14's IDM defaults (1.2 s, 2 m)
     reactive_time_headway_s: float = 0.5
@@ -166,14 +169,9 @@ def ego_log(center_pose: np.ndarray, window: int) -> EgoLog:
 def route_of(log: RecordedLog, pose: np.ndarray, config: WindowConfig) -> Tuple[str, ...]:
     """Roadblock ids of the lanes the rear-axle poses ``(T, 3)`` drive on, in order, extended along successors."""
     lanes = log.map.lanes
-    lane_index = lane_index_of_poses(log.map, pose, config.ego_lane_distance_m)
-    lane_index = lane_index[lane_index >= 0]
-    if not len(lane_index):
+    sequence = match_lanes(log.map, pose[:: config.route_pose_stride], config.ego_lane_distance_m)
+    if not sequence:
         return ()
-    sequence = [int(lane_index[0])]
-    for k in lane_index[1:]:
-        if int(k) != sequence[-1]:
-            sequence.append(int(k))
     index = {lane_id: k for k, lane_id in enumerate(lanes.ids)}
     successors = lanes.successor_ids or tuple(() for _ in lanes.ids)
     lines = lanes.centerlines
@@ -192,7 +190,9 @@ def route_of(log: RecordedLog, pose: np.ndarray, config: WindowConfig) -> Tuple[
     route: List[str] = []
     for k in sequence:
         roadblock = lanes.roadblock_ids[k]
-        if not route or route[-1] != roadblock:
+        if roadblock in route:  # back in a roadblock already passed (lanes overlapping at a merge): cut the loop
+            del route[route.index(roadblock) + 1 :]
+        else:
             route.append(roadblock)
     return tuple(route)
 
