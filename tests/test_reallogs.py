@@ -312,3 +312,19 @@ def test_te_planner_runs_a_real_log_in_every_challenge_without_a_failed_step():
         assert history.planner_failures == 0
         assert all(np.isfinite(t.pose).all() for _, t in history.planned)
         assert np.isfinite(history.ego.pose).all()
+
+
+def test_the_route_follows_connected_lanes_where_lanes_overlap():
+    from nuplan_te_planner.reallogs.lane_graph import LaneRecord, build_map, match_lanes
+
+    line = lambda x0, x1, y: np.stack([np.linspace(x0, x1, 11), np.full(11, y)], 1)  # noqa: E731
+    records = [
+        LaneRecord("a", line(0, 50, 0.0), successors=("b",), predecessors=(), neighbors=()),
+        LaneRecord("b", line(50, 100, 0.0), successors=(), predecessors=("a",), neighbors=()),
+        # an unconnected lane lying over b, nearer to the driven path there (as junction lanes overlap in nuScenes)
+        LaneRecord("c", line(50, 100, 0.5), successors=(), predecessors=(), neighbors=()),
+    ]
+    scenario_map, _ = build_map(records)
+    driven = np.stack([np.linspace(1, 99, 50), np.full(50, 0.35), np.zeros(50)], 1)
+    ids = [scenario_map.lanes.ids[k] for k in match_lanes(scenario_map, driven)]
+    assert ids == ["a", "b"]
