@@ -125,8 +125,14 @@ def _lane_index(scenario_map: ScenarioMap, members: List[int]) -> Dict[int, int]
     return {members[k]: rank for rank, k in enumerate(order)}
 
 
-def with_lane_connectors(scenario_map: ScenarioMap) -> Tuple[ScenarioMap, Dict[Tuple[str, str], str]]:
+def with_lane_connectors(
+    scenario_map: ScenarioMap, keep_lane_polygons: bool = False
+) -> Tuple[ScenarioMap, Dict[Tuple[str, str], str]]:
     """The map with a connector carved out of every direct lane -> lane link (see the module docstring).
+
+    ``keep_lane_polygons``: the existing elements keep their polygons (recorded maps, whose lane polygons were made
+    disjoint and must stay so for nuPlan's metrics); otherwise every polygon is rebuilt from the trimmed centre line
+    and the width, as Synth14's maps are written.
 
     :return: the new map and ``(roadblock, next roadblock) -> new roadblock connector id``.
     """
@@ -173,7 +179,10 @@ def with_lane_connectors(scenario_map: ScenarioMap) -> Tuple[ScenarioMap, Dict[T
         rows.append(
             [f"{a}__{b}", line, block, scenario_map.widths_m[index[a]], lanes.speed_limit_mps[index[a]], True, [b]]
         )
-    lefts, rights, rings = zip(*(geometry.lane_polygon(row[1], row[3]) for row in rows))
+    lefts, rights, rings = (list(x) for x in zip(*(geometry.lane_polygon(row[1], row[3]) for row in rows)))
+    if keep_lane_polygons and lanes.polygons is not None:
+        for i in range(len(lanes.ids)):  # rows start with the existing elements, in order
+            rings[i] = lanes.polygons.element(i)
     new_lanes = LaneSet(
         ids=tuple(row[0] for row in rows),
         centerlines=PolylineSet.from_arrays([row[1] for row in rows]),
@@ -195,12 +204,13 @@ def with_lane_connectors(scenario_map: ScenarioMap) -> Tuple[ScenarioMap, Dict[T
     return new_map, joints
 
 
-def write_map(scenario_map: ScenarioMap, maps_root: str) -> MapExport:
+def write_map(scenario_map: ScenarioMap, maps_root: str, keep_lane_polygons: bool = False) -> MapExport:
     """Write ``scenario_map`` under ``maps_root`` (created) and return the fid tables.
 
-    Direct lane -> lane links are first replaced by carved connectors (:func:`with_lane_connectors`).
+    Direct lane -> lane links are first replaced by carved connectors (:func:`with_lane_connectors`, which also takes
+    ``keep_lane_polygons``).
     """
-    scenario_map, joints = with_lane_connectors(scenario_map)
+    scenario_map, joints = with_lane_connectors(scenario_map, keep_lane_polygons)
     lanes = scenario_map.lanes
     e = len(lanes)
     if lanes.polygons is None or lanes.successor_ids is None:

@@ -465,7 +465,7 @@ class RealLogScenarioBuilder(AbstractScenarioBuilder):
             scenario = log_scenarios(path, window)[0][index]
             if path not in exports:
                 folder = nuplan_safe_name("/".join(scenario.token.split("/")[:2]))
-                exports[path] = write_map(scenario.map, os.path.join(self._maps_root, folder))
+                exports[path] = write_map(scenario.map, os.path.join(self._maps_root, folder), keep_lane_polygons=True)
             out.append(RecordedLogScenario(scenario, exports[path], self._vehicle))
         return out
 

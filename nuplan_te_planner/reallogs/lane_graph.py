@@ -340,7 +340,7 @@ def _roadblock_areas(rings: List[np.ndarray], roadblock_ids: Sequence[str]) -> L
     return out
 
 
-def _make_lanes_disjoint(rings: List[np.ndarray], is_connector: np.ndarray, min_overlap_m2: float = 0.05) -> int:
+def _make_lanes_disjoint(rings: List[np.ndarray], is_connector: np.ndarray, min_overlap_m2: float = 1e-6) -> int:
     """Cut every lane's polygon (not a connector's) where it overlaps an earlier lane's, in place; returns how many
     were cut. nuPlan's lanes never overlap (its metrics look up *the* lane under a point), recorded maps' lanes do
     at merges and where polygons were rebuilt from widths; the union of the lanes, the drivable area, is unchanged.
