@@ -371,33 +371,6 @@ def _make_lanes_disjoint(rings: List[np.ndarray], is_connector: np.ndarray, min_
     return cut
 
 
-def lane_index_of_poses(
-    scenario_map: ScenarioMap, pose: np.ndarray, max_distance_m: float = 3.0, max_heading_rad: float = np.pi / 3
-) -> np.ndarray:
-    """``(T,)`` the lane element each pose ``(T, 3)`` drives on (-1: none): among centre lines within
-    ``max_distance_m`` whose local heading is within ``max_heading_rad`` of the pose's, the nearest one."""
-    lanes = scenario_map.lanes
-    points = lanes.centerlines.points_xy
-    element = lanes.centerlines.element_index
-    heading = _point_headings(lanes.centerlines)
-    out = np.full(len(pose), -1, dtype=np.int64)
-    tree = shapely.STRtree(shapely.points(points))
-    query = shapely.points(pose[:, :2])
-    pairs = tree.query(query, predicate="dwithin", distance=max_distance_m)
-    if pairs.size == 0:
-        return out
-    t, p = pairs
-    d = np.linalg.norm(points[p] - pose[t, :2], axis=1)
-    dh = np.abs(np.angle(np.exp(1j * (heading[p] - pose[t, 2]))))
-    ok = dh <= max_heading_rad
-    t, p, d = t[ok], p[ok], d[ok]
-    order = np.lexsort((d, t))
-    t, p = t[order], p[order]
-    first = np.concatenate([[True], t[1:] != t[:-1]]) if len(t) else np.zeros(0, bool)
-    out[t[first]] = element[p[first]]
-    return out
-
-
 def lane_candidates_of_poses(
     scenario_map: ScenarioMap, pose: np.ndarray, max_distance_m: float = 3.0, max_heading_rad: float = np.pi / 3
 ) -> List[Dict[int, float]]:
@@ -480,8 +453,3 @@ def _point_headings(lines: PolylineSet) -> np.ndarray:
         a, b = lines.starts[k], lines.starts[k + 1]
         out[a:b] = geometry.headings(lines.points_xy[a:b]) if b - a >= 2 else 0.0
     return out
-
-
-def lane_successors(scenario_map: ScenarioMap) -> Dict[str, Tuple[str, ...]]:
-    lanes = scenario_map.lanes
-    return dict(zip(lanes.ids, lanes.successor_ids or tuple(() for _ in lanes.ids)))
