@@ -4,8 +4,12 @@ nuPlan's ``NuPlanMap`` (over ``GPKGMapsDB``) then serves it like a real city map
 roadblock connectors, baseline paths, boundaries, intersections, crosswalks, stop lines, car parks, road segments.
 The layout follows ``shared/nuplan/DEVKIT.md`` and the devkit's readers (``nuplan/common/maps/nuplan_map``):
 
-* one maps root per map: ``<root>/nuplan-maps-v1.0.json`` and ``<root>/<location>/<version>/map.gpkg`` for each of
-  the four locations ``GPKGMapsDB`` opens (the same file, hard-linked where the file system allows);
+* one maps root for many maps, laid out as nuPlan's own: ``<root>/nuplan-maps-v1.0.json`` lists every map name and
+  ``<root>/<map name>/<version>/map.gpkg`` holds each map. Every map has a name of its own (a Synth14 scenario's
+  token, a recorded log's name), so that a process that is given only the map name finds the map as the simulation
+  does: nuPlan's submission server (``run_submission_planner``) builds its map API from ``$NUPLAN_DATA_ROOT/maps``
+  and the name that ``RemotePlanner`` sends. ``GPKGMapsDB`` also opens its four hard-coded locations
+  (:data:`MAP_LOCATIONS`) when it starts: the first map written to a root is linked there as well;
 * integer fids, unique across layers (lanes and connectors ``1..E``, then one offset per layer), numeric id columns;
 * every layer in the projected CRS :data:`CRS` (coordinates are written as they are: local metres), the ``meta``
   table names it; a layer the map lacks holds one dummy polygon far away, so that every layer exists.
@@ -22,6 +26,7 @@ unchanged.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -45,8 +50,10 @@ from nuplan_te_planner.scene import LaneSet, PolylineSet, TrafficLightStatus  # 
 
 #: ``GPKGMapsDB`` opens all four of these.
 MAP_LOCATIONS = ("sg-one-north", "us-ma-boston", "us-nv-las-vegas-strip", "us-pa-pittsburgh-hazelwood")
-#: Location under which a Synth14 map is served.
+#: The name of a map written without one (the four locations above are nuPlan's and are not served as maps).
 LOCATION = "us-nv-las-vegas-strip"
+#: Characters a map name may hold (it is a folder name and a key of the version json).
+_MAP_NAME_CHARACTERS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
 MAP_VERSION = "nuplan-maps-v1.0"
 #: Per-location map version (a folder name).
 LOCATION_VERSION = "synth14"
@@ -73,7 +80,7 @@ class MapExport:
     """Where a map was written and how its ids map to nuPlan fids.
 
     :param maps_root: folder holding ``nuplan-maps-v1.0.json``. :param map_version: ``GPKGMapsDB``'s version name.
-    :param location: the map name to ask the maps DB for.
+    :param location: the map name to ask the maps DB for (``map_api.map_name``).
     :param lane_fid: Synth14 lane / connector id -> fid. :param roadblock_fid: roadblock (connector) id -> fid.
     :param joint_blocks: ``(roadblock, next roadblock)`` -> the roadblock connector carved between them.
     """
@@ -204,12 +211,23 @@ def with_lane_connectors(
     return new_map, joints
 
 
-def write_map(scenario_map: ScenarioMap, maps_root: str, keep_lane_polygons: bool = False) -> MapExport:
-    """Write ``scenario_map`` under ``maps_root`` (created) and return the fid tables.
+def write_map(
+    scenario_map: ScenarioMap, maps_root: str, map_name: str = LOCATION, keep_lane_polygons: bool = False
+) -> MapExport:
+    """Write ``scenario_map`` as map ``map_name`` under ``maps_root`` (created; other maps there stay) and return
+    the fid tables.
 
     Direct lane -> lane links are first replaced by carved connectors (:func:`with_lane_connectors`, which also takes
-    ``keep_lane_polygons``).
+    ``keep_lane_polygons``). The GeoPackage is written to a temporary file and moved into place, and the version
+    json is updated under a file lock, so that processes writing maps to one root at the same time do not clash.
+
+    :raises ValueError: ``map_name`` is empty, holds characters other than letters, digits, ``_``, ``-`` and ``.``,
+        or names one of nuPlan's locations other than :data:`LOCATION`.
     """
+    if not map_name or not set(map_name) <= _MAP_NAME_CHARACTERS or map_name.startswith("."):
+        raise ValueError(f"map name {map_name!r}: use letters, digits, '_', '-' and '.' (it becomes a folder name)")
+    if map_name in MAP_LOCATIONS and map_name != LOCATION:
+        raise ValueError(f"map name {map_name!r} is one of nuPlan's locations: choose another")
     scenario_map, joints = with_lane_connectors(scenario_map, keep_lane_polygons)
     lanes = scenario_map.lanes
     e = len(lanes)
@@ -369,28 +387,49 @@ def write_map(scenario_map: ScenarioMap, maps_root: str, keep_lane_polygons: boo
         ),
     }
     os.makedirs(maps_root, exist_ok=True)
-    first_path = ""
-    for location in MAP_LOCATIONS:
-        folder = os.path.join(maps_root, location, LOCATION_VERSION)
-        os.makedirs(folder, exist_ok=True)
-        path = os.path.join(folder, "map.gpkg")
-        if os.path.exists(path):
-            os.remove(path)
-        if first_path:
-            _link_or_copy(first_path, path)
-            continue
-        for name, frame in layers.items():
-            frame.to_file(path, layer=name, driver="GPKG", engine="pyogrio")
-        meta = pd.DataFrame({"key": ["projectedCoordSystem"], "value": [CRS]})
-        pyogrio.write_dataframe(meta, path, layer="meta", driver="GPKG")
-        first_path = path
-    with open(os.path.join(maps_root, f"{MAP_VERSION}.json"), "w") as handle:
-        json.dump({loc: {"version": LOCATION_VERSION, "layers": {}} for loc in MAP_LOCATIONS}, handle)
-    return MapExport(maps_root, MAP_VERSION, LOCATION, lane_fid, roadblock_fid, joints)
+    folder = os.path.join(maps_root, map_name, LOCATION_VERSION)
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, "map.gpkg")
+    partial = os.path.join(folder, f".map.{os.getpid()}.partial.gpkg")  # GDAL wants the .gpkg ending
+    if os.path.exists(partial):
+        os.remove(partial)
+    for name, frame in layers.items():
+        frame.to_file(partial, layer=name, driver="GPKG", engine="pyogrio")
+    meta = pd.DataFrame({"key": ["projectedCoordSystem"], "value": [CRS]})
+    pyogrio.write_dataframe(meta, partial, layer="meta", driver="GPKG")
+    os.replace(partial, path)
+    _register_map(maps_root, map_name, path)
+    return MapExport(maps_root, MAP_VERSION, map_name, lane_fid, roadblock_fid, joints)
 
 
 def _rings(polylines: object) -> List[np.ndarray]:
     return [polylines.element(i) for i in range(len(polylines))]
+
+
+def _register_map(maps_root: str, map_name: str, path: str) -> None:
+    """Add ``map_name`` to the root's version json (and link ``path`` to nuPlan's four locations that have no map
+    yet), under an exclusive lock of ``<root>/.maps.lock``."""
+    with open(os.path.join(maps_root, ".maps.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            for location in MAP_LOCATIONS:
+                target = os.path.join(maps_root, location, LOCATION_VERSION, "map.gpkg")
+                if location != map_name and not os.path.exists(target):
+                    os.makedirs(os.path.dirname(target), exist_ok=True)
+                    _link_or_copy(path, target)
+            version_file = os.path.join(maps_root, f"{MAP_VERSION}.json")
+            listed: Dict[str, object] = {}
+            if os.path.exists(version_file):
+                with open(version_file) as handle:
+                    listed = json.load(handle)
+            for name in (*MAP_LOCATIONS, map_name):
+                listed[name] = {"version": LOCATION_VERSION, "layers": {}}
+            partial = f"{version_file}.{os.getpid()}.partial"
+            with open(partial, "w") as handle:
+                json.dump(listed, handle, indent=1, sort_keys=True)
+            os.replace(partial, version_file)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def _link_or_copy(source: str, target: str) -> None:

@@ -7,7 +7,9 @@ the ``AbstractScenario`` interface, and its map through the devkit's real ``NuPl
 
 Iteration 0 is the Synth14 start step; there are ``duration_steps`` iterations (150: 0 .. 14.9 s, as a 15 s nuPlan
 scenario at 0.1 s has; nuPlan's open-loop metrics assume a multiple of 10). Tokens are
-``<type>_<seed>``; the log name is ``synth14_<type>``; the map name is :data:`.gpkg.LOCATION`.
+``<type>_<seed>``; the log name is ``synth14_<type>``; the map name is the token: every scenario's map is one map
+of a shared maps root (:func:`.gpkg.write_map`), so that nuPlan's submission server, which is given only the map
+name, finds it under ``$NUPLAN_DATA_ROOT/maps`` as the simulation does.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ from nuplan.planning.simulation.observation.observation_type import DetectionsTr
 from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling  # noqa: E402
 from nuplan.planning.utils.multithreading.worker_pool import WorkerPool  # noqa: E402
 
-from nuplan_te_planner.devkit.gpkg import MapExport, write_map  # noqa: E402
+from nuplan_te_planner.devkit.gpkg import MAP_VERSION, MapExport, write_map  # noqa: E402
 from nuplan_te_planner.scenarios.families import FAMILIES, generate  # noqa: E402
 from nuplan_te_planner.scenarios.scenario import DT_S, Scenario  # noqa: E402
 from nuplan_te_planner.scene import AgentType  # noqa: E402
@@ -116,7 +118,8 @@ class Synth14Scenario(AbstractScenario):
     def map_api(self) -> AbstractMap:
         from nuplan.common.maps.nuplan_map.nuplan_map import NuPlanMap
 
-        return NuPlanMap(get_maps_db(self._export.maps_root, self._export.map_version), self._export.location)
+        export = self._export
+        return NuPlanMap(maps_db(export.maps_root, export.map_version, export.location), export.location)
 
     def __reduce__(self):
         return self.__class__, (self._scenario, self._export, self._vehicle)
@@ -309,10 +312,20 @@ class Synth14Scenario(AbstractScenario):
             yield TrafficLightStatuses(self._lights(step))
 
 
+def maps_db(maps_root: str, map_version: str, map_name: str):
+    """The devkit's (cached) ``GPKGMapsDB`` of ``maps_root``, opened again when it was opened before ``map_name``
+    was written there (it reads the root's version json once, when it opens)."""
+    db = get_maps_db(maps_root, map_version)
+    if map_name not in db.get_locations():
+        get_maps_db.cache_clear()
+        db = get_maps_db(maps_root, map_version)
+    return db
+
+
 def build_scenario(scenario_type: str, seed: int, maps_root: str, vehicle_parameters=None) -> Synth14Scenario:
-    """Generate one Synth14 scenario and export its map under ``<maps_root>/<token>``."""
+    """Generate one Synth14 scenario and export its map, named by its token, to ``maps_root``."""
     scenario = generate(scenario_type, seed)
-    export = write_map(scenario.map, os.path.join(maps_root, scenario.token))
+    export = write_map(scenario.map, maps_root, map_name=scenario.token)
     return Synth14Scenario(scenario, export, vehicle_parameters)
 
 
@@ -325,7 +338,7 @@ class Synth14ScenarioBuilder(AbstractScenarioBuilder):
     None: 1), ``scenario_tokens`` (``(log_name, "<type>_<seed>")`` pairs; they replace the two above) and
     ``limit_total_scenarios`` are honoured; the other fields concern real logs and are ignored.
 
-    :param maps_root: folder the GeoPackages are written to (one sub-folder per scenario).
+    :param maps_root: the maps root the GeoPackages are written to (one map per scenario, named by its token).
     :param first_seed: seed of the first scenario of each type.
     :param vehicle_parameters: the ego's geometry (nuPlan's scenario builders all take it).
     """
@@ -365,9 +378,11 @@ class Synth14ScenarioBuilder(AbstractScenarioBuilder):
         return [build_scenario(t, seed, self._maps_root, self._vehicle) for t, seed in pairs]
 
     def get_map_factory(self) -> AbstractMapFactory:
-        """Not available: every Synth14 scenario has a map of its own (``scenario.map_api``), so a map name alone
-        (all are served as :data:`.gpkg.LOCATION`) does not identify one. Only nuBoard asks for it."""
-        raise NotImplementedError("Synth14 maps are per scenario: use scenario.map_api")
+        """nuPlan's map factory over the maps root: a scenario's map by its name (the scenario's token), for the
+        scenarios that this builder has served (nuBoard asks for it)."""
+        from nuplan.common.maps.nuplan_map.map_factory import NuPlanMapFactory
+
+        return NuPlanMapFactory(get_maps_db(self._maps_root, MAP_VERSION))
 
 
 def nuplan_safe_name(token: str) -> str:
@@ -464,11 +479,13 @@ class RealLogScenarioBuilder(AbstractScenarioBuilder):
         for path, index in chosen:
             scenario = log_scenarios(path, window)[0][index]
             if path not in exports:
-                folder = nuplan_safe_name("/".join(scenario.token.split("/")[:2]))
-                exports[path] = write_map(scenario.map, os.path.join(self._maps_root, folder), keep_lane_polygons=True)
+                map_name = nuplan_safe_name("/".join(scenario.token.split("/")[:2]))
+                exports[path] = write_map(scenario.map, self._maps_root, map_name=map_name, keep_lane_polygons=True)
             out.append(RecordedLogScenario(scenario, exports[path], self._vehicle))
         return out
 
     def get_map_factory(self) -> AbstractMapFactory:
-        """Not available: each recorded log has a map of its own (``scenario.map_api``)."""
-        raise NotImplementedError("recorded-log maps are per log: use scenario.map_api")
+        """nuPlan's map factory over the maps root: a log's map by its name (the scenario's ``log_name``)."""
+        from nuplan.common.maps.nuplan_map.map_factory import NuPlanMapFactory
+
+        return NuPlanMapFactory(get_maps_db(self._maps_root, MAP_VERSION))
