@@ -63,15 +63,26 @@ def vehicle_from_devkit(parameters: object) -> VehicleParameters:
     )
 
 
-def to_ego_states(trajectory: PlannedTrajectory, start: TimePoint, vehicle_parameters: object) -> List[EgoState]:
+def to_ego_states(
+    trajectory: PlannedTrajectory, start: TimePoint, vehicle_parameters: object, float32_states: bool = False
+) -> List[EgoState]:
     """Rear-axle ``EgoState``s of a planned trajectory; times are ``start`` + offsets (exact microseconds).
 
     Steering is the kinematic-bicycle angle of the path curvature ``yaw_rate / speed`` (0 below 0.1 m/s).
+    ``float32_states``: every pose, velocity, acceleration, steering angle and yaw rate rounded to the nearest
+    float32, the precision of the leaderboard's protobuf messages (``StateSE2``, ``StateVector2D`` and ``EgoState``
+    hold 32-bit floats), so that ``RemotePlanner`` reads back exactly the states the planner returned.
     """
     offsets_us = np.round((trajectory.time_s - trajectory.time_s[0]) * 1e6).astype(np.int64)
     speed = trajectory.speed_mps
     curvature = np.where(np.abs(speed) > 0.1, trajectory.yaw_rate_rps / np.maximum(np.abs(speed), 0.1), 0.0)
     steering = np.arctan(vehicle_parameters.wheel_base * curvature)
+    pose, acceleration, yaw_rate = trajectory.pose, trajectory.acceleration_mps2, trajectory.yaw_rate_rps
+    if float32_states:
+        pose, speed, acceleration, steering, yaw_rate = (
+            np.asarray(values, dtype=np.float64).astype(np.float32).astype(np.float64)
+            for values in (pose, speed, acceleration, steering, yaw_rate)
+        )
     return [
         EgoState.build_from_rear_axle(
             rear_axle_pose=StateSE2(float(x), float(y), float(h)),
@@ -82,9 +93,7 @@ def to_ego_states(trajectory: PlannedTrajectory, start: TimePoint, vehicle_param
             vehicle_parameters=vehicle_parameters,
             angular_vel=float(w),
         )
-        for (x, y, h), v, a, d, w, dt in zip(
-            trajectory.pose, speed, trajectory.acceleration_mps2, steering, trajectory.yaw_rate_rps, offsets_us
-        )
+        for (x, y, h), v, a, d, w, dt in zip(pose, speed, acceleration, steering, yaw_rate, offsets_us)
     ]
 
 
@@ -111,6 +120,9 @@ class TEGameFormerPlanner(AbstractPlanner):
     :param config: a complete :class:`PlannerConfig` (Python use); the keyword settings override its fields.
     :param progress_on_route_only: a candidate's progress counts until its centre leaves the route's lanes
         (:class:`~nuplan_te_planner.scoring.ScorerConfig`; default False, PDM-Closed's measure).
+    :param float32_states: return states rounded to float32 (:func:`to_ego_states`; default True), the precision in
+        which the leaderboard's ``RemotePlanner`` receives them, so that a simulation drives the same trajectory
+        in-process and through the submission server (about 1e-5 m at 100 m from the map's origin).
     """
 
     requires_scenario: bool = False
@@ -133,6 +145,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         planner_name: str = "te_gameformer",
         config: Optional[PlannerConfig] = None,
         progress_on_route_only: bool = False,
+        float32_states: bool = True,
     ) -> None:
         base = config or PlannerConfig()
         self.config = replace(
@@ -153,6 +166,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         self.drivable_radius_m = float(drivable_radius_m)
         self.repair_route = bool(repair_route)
         self.seed = int(seed)
+        self.float32_states = bool(float32_states)
         self._name = str(planner_name)
         self._planner: Optional[TEPlanner] = None
         self._scenes: Optional[SceneBuilder] = None
@@ -203,7 +217,9 @@ class TEGameFormerPlanner(AbstractPlanner):
         for reason in result.report.reasons:
             logger.debug("te_gameformer iteration %d: %s", current_input.iteration.index, reason)
         vehicle = ego_state.car_footprint.vehicle_parameters
-        return InterpolatedTrajectory(to_ego_states(result.trajectory, ego_state.time_point, vehicle))
+        return InterpolatedTrajectory(
+            to_ego_states(result.trajectory, ego_state.time_point, vehicle, self.float32_states)
+        )
 
     # ------------------------------------------------------------------------------------------ helpers
     def _repair_route(self, ego_state: EgoState) -> None:
@@ -252,6 +268,5 @@ class TEGameFormerPlanner(AbstractPlanner):
         steps = int(round(cfg.trajectory_horizon_s / cfg.dt_s))
         now_s = ego_state.time_point.time_s
         trajectory = straight_stop(pose, speed, now_s + np.arange(steps + 1) * cfg.dt_s, cfg.braking_deceleration_mps2)
-        return InterpolatedTrajectory(
-            to_ego_states(trajectory, ego_state.time_point, ego_state.car_footprint.vehicle_parameters)
-        )
+        vehicle = ego_state.car_footprint.vehicle_parameters
+        return InterpolatedTrajectory(to_ego_states(trajectory, ego_state.time_point, vehicle, self.float32_states))
