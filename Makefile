@@ -3,7 +3,7 @@ PYTHON ?= python3
 # The CPU build that installs from this machine's disk; a plain `pip install torch` would pull a multi-GB CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install test lint bench fuzz demo nuplan train reallogs reallogs-check
+.PHONY: install test lint bench fuzz demo nuplan submission-check train reallogs reallogs-check
 
 # A GameFormer-Planner state dict for the demo and the nuPlan runs (empty: the shipped checkpoints/synth14_gameformer.pth;
 # random: random weights)
@@ -58,6 +58,12 @@ reallogs-check:
 # The TE planner on Synth14 through nuPlan's own run_simulation, all three challenges (needs nuplan-devkit installed).
 nuplan:
 	$(if $(CHECKPOINT),TE_GAMEFORMER_CHECKPOINT=$(if $(filter random,$(CHECKPOINT)),random,$(abspath $(CHECKPOINT)))) $(PYTHON) -m nuplan_te_planner.cli nuplan --challenge all --planner te_gameformer_synth14 --out results/nuplan worker=sequential
+
+# The leaderboard's path: nuPlan's submission server (the image's entry point) and RemotePlanner over gRPC on
+# localhost, Synth14 seed 0 in all three challenges, compared with an in-process run (needs nuplan-devkit, grpcio,
+# docker; docs/nuplan.md). Prints the per-scenario table and the step times; fails unless every score is equal.
+submission-check:
+	$(PYTHON) -m nuplan_te_planner.cli submission-check --challenge all --seed 0 --out results/submission_check
 
 # Stage 1 of the shipped checkpoint's recipe (checkpoints/MODEL_CARD.md lists the two stages after it, each from the
 # last one's weights with --init): Synth14 samples (training seeds 1000-1199, validation 900-909; the suite evaluates

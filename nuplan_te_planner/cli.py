@@ -7,6 +7,7 @@ te-planner render --data LOG_FILE [--index K] --out DIR   (a recorded-log scenar
 te-planner nuplan --challenge all --planner te_gameformer --out DIR [HYDRA_OVERRIDE ...]   (needs nuplan-devkit)
 te-planner nuplan --scenario-builder reallogs --data DIR --planner te_gameformer_synth14 --out DIR   (recorded logs)
 te-planner crosscheck DIR [--planner NAME]   (our metrics on nuPlan's own simulation logs, next to nuPlan's scores)
+te-planner submission-check --challenge all --seed 0 --out DIR   (the leaderboard's gRPC path beside in-process)
 te-planner dataset --out DIR [--seeds 1000 30] [--stride 5]   (Synth14 training samples, GameFormer-Planner's layout)
 te-planner nuplan-dataset --scenario-builder nuplan --scenario-filter F --out DIR [OVERRIDE ...]   (needs the devkit)
 te-planner calibrate --checkpoint C --samples DIR --fractions 0.3 0.3   (TE thresholds for a checkpoint)
@@ -189,6 +190,26 @@ def _crosscheck(args: argparse.Namespace) -> int:
     worst = max((abs(r.ours - r.nuplan) for r in rows), default=0.0)
     print(f"\n{len(rows)} scenarios; largest score difference {100 * worst:.3f} (x100)")
     return 0
+
+
+def _submission_check(args: argparse.Namespace) -> int:
+    from nuplan_te_planner.devkit.submission_check import check_passed, format_report, submission_check
+
+    challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
+    result = submission_check(
+        args.out,
+        args.planner,
+        challenges,
+        seed=args.seed,
+        scenario_types=args.types,
+        step_timeout_s=args.step_timeout,
+        torch_threads=args.torch_threads,
+    )
+    report = format_report(result, args.planner)
+    print(report)
+    with open(f"{args.out}/submission_check.md", "w") as handle:
+        handle.write(report + "\n")
+    return 0 if check_passed(result) else 1
 
 
 def _dataset(args: argparse.Namespace) -> int:
@@ -500,6 +521,20 @@ def build_parser() -> argparse.ArgumentParser:
     chk.add_argument("run_dir", help="a run_simulation output_dir (one challenge)")
     chk.add_argument("--planner", default=None, help="only this planner's logs")
     chk.set_defaults(func=_crosscheck)
+    sub_check = sub.add_parser(
+        "submission-check",
+        help="nuPlan's submission server and RemotePlanner over gRPC on Synth14, beside an in-process run (devkit)",
+    )
+    sub_check.add_argument("--challenge", default="all", choices=["all", *CHALLENGES])
+    sub_check.add_argument("--planner", default="te_gameformer_synth14", help="the config/planner preset served")
+    sub_check.add_argument("--seed", type=int, default=0, help="the Synth14 seed (one scenario per type)")
+    sub_check.add_argument("--types", nargs="+", default=None, help="Synth14 scenario types (default: all 14)")
+    sub_check.add_argument(
+        "--step-timeout", type=float, default=None, help="RemotePlanner's compute_trajectory_timeout [s] (devkit: 1)"
+    )
+    sub_check.add_argument("--torch-threads", type=int, default=1, help="torch threads of the planner (both runs)")
+    sub_check.add_argument("--out", default="results/submission_check")
+    sub_check.set_defaults(func=_submission_check)
     data = sub.add_parser("dataset", help="write Synth14 training samples (GameFormer-Planner's processed-data layout)")
     data.add_argument("--out", required=True)
     data.add_argument("--types", nargs="+", default=None, help="scenario types (default: all 14)")

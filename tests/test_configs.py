@@ -127,3 +127,29 @@ def test_every_planner_option_of_the_runner_is_an_option_of_simulate_and_render(
     for command in ("simulate", "render"):
         dests = {action.dest for action in subparsers.choices[command]._actions}
         assert set(PLANNER_OPTIONS) <= dests, (command, set(PLANNER_OPTIONS) - dests)
+
+
+def test_the_submission_image_serves_a_preset_and_checkpoint_of_the_repository_as_the_check_runs_them():
+    """submission/: the entry point starts run_submission_planner.py with the Hydra arguments that
+    ``te-planner submission-check`` gives it (output_dir, planner, this package's configs before nuPlan's two), and
+    the Dockerfile's default preset and checkpoint are files of the repository."""
+    import re
+    import shlex
+
+    from nuplan_te_planner.devkit.simulation import NUPLAN_SEARCH_PATH
+
+    root = CONFIG_DIR.parent
+    script = (root / "submission" / "entrypoint.sh").read_text()
+    command = shlex.split(script[script.index("conda run") :].replace("\\\n", " "))
+    assert command[command.index("python") + 1 : command.index("python") + 3][0] == "-u"
+    assert command[command.index("-u") + 1].endswith("nuplan/planning/script/run_submission_planner.py")
+    hydra_args = command[command.index("-u") + 2 :]
+    assert [a.split("=", 1)[0] for a in hydra_args] == ["output_dir", "planner", "hydra.searchpath"]
+    searchpath = hydra_args[2].split("=", 1)[1].strip("[]").split(", ")
+    assert searchpath[0].endswith("/config") and tuple(searchpath[1:]) == NUPLAN_SEARCH_PATH
+    default_preset = re.search(r"TE_PLANNER_PRESET:-(\w+)", hydra_args[1]).group(1)
+    dockerfile = (root / "submission" / "Dockerfile").read_text()
+    assert re.search(r"^ARG PLANNER=(\w+)$", dockerfile, re.M).group(1) == default_preset
+    assert (CONFIG_DIR / "planner" / f"{default_preset}.yaml").is_file()
+    checkpoint = re.search(r"^ARG CHECKPOINT=(\S+)$", dockerfile, re.M).group(1)
+    assert (root / checkpoint).is_file(), f"the Dockerfile's default checkpoint {checkpoint} is not in the repository"
