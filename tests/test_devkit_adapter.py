@@ -35,6 +35,10 @@ from nuplan_te_planner.planner import PlannerConfig  # noqa: E402
 LIGHTS = "starting_straight_traffic_light_intersection_traversal"
 
 
+#: The returned states are float32 (float32_states, the leaderboard's precision): one float32 step at Synth14's
+#: coordinates (up to about 610 m from the map's origin) [m].
+FLOAT32_SPACING_M = float(np.spacing(np.float32(1024.0)))
+
 @pytest.fixture(scope="module")
 def maps_root(tmp_path_factory) -> str:
     return str(tmp_path_factory.mktemp("synth14_maps"))
@@ -145,7 +149,7 @@ def test_planner_returns_an_8_s_trajectory_from_now(light_scenario):
     poses = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
     assert np.isfinite(poses).all()
     start = light_scenario.initial_ego_state.rear_axle
-    np.testing.assert_allclose(poses[0], [start.x, start.y, start.heading], atol=1e-6)
+    np.testing.assert_allclose(poses[0], [start.x, start.y, start.heading], atol=1e-6 + FLOAT32_SPACING_M)
     report = planner.last_report
     assert report is not None and report.agent_decodes > 0
     assert planner.name() == "te_gameformer" and planner.observation_type() is DetectionsTracks
@@ -340,7 +344,7 @@ def test_mutated_observations_and_map_layers_never_crash_a_step(light_scenario, 
     assert np.isfinite(poses).all()
     assert trajectory.end_time.time_s - states[0].time_point.time_s >= 8.0 - 1e-9
     start = light_scenario.initial_ego_state.rear_axle
-    np.testing.assert_allclose(poses[0], [start.x, start.y, start.heading], atol=1e-6)
+    np.testing.assert_allclose(poses[0], [start.x, start.y, start.heading], atol=1e-6 + FLOAT32_SPACING_M)
     if mutation == "map_raises":
         assert "could not build the scene" in caplog.text
     else:

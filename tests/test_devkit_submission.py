@@ -33,7 +33,7 @@ from nuplan_te_planner.devkit.submission_check import (  # noqa: E402
     submission_check,
     write_synth14_maps,
 )
-from nuplan_te_planner.scenarios import generate  # noqa: E402
+from nuplan_te_planner.scenarios.families import generate  # noqa: E402
 
 PRESET = "te_gameformer_synth14"
 #: a junction with traffic lights and agents (lights and the route travel through the protocol)
@@ -110,19 +110,22 @@ def test_a_server_killed_mid_run_fails_the_simulation_instead_of_hanging(tmp_pat
             0,
             [SCENARIO_TYPE, "starting_left_turn"],
         )
-        simulation = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        log_path = tmp_path / "simulation.log"
+        with open(log_path, "w") as log:  # a file, not a pipe: a full pipe would stall the simulation
+            simulation = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 300
-        while "Planner initialized" not in server.log_tail(200) and time.monotonic() < deadline:
-            assert simulation.poll() is None, simulation.stdout.read()[-3000:]
+        while "Planner initialized" not in server.log_tail(400) and time.monotonic() < deadline:
+            assert simulation.poll() is None, log_path.read_text()[-3000:]
             time.sleep(0.5)
         time.sleep(3.0)  # a few steps into the first scenario
         server.stop()
         assert not server.alive()
         try:
-            output, _ = simulation.communicate(timeout=600)
+            simulation.wait(timeout=600)
         except subprocess.TimeoutExpired:
             simulation.kill()
             pytest.fail("run_simulation hung after the submission server died")
+    output = log_path.read_text()
     assert _port_is_closed(server.port)
     report = pd.read_parquet(tmp_path / "remote" / "closed_loop_nonreactive_agents" / "runner_report.parquet")
     assert len(report) == 2, output[-3000:]

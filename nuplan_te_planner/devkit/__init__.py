@@ -4,9 +4,10 @@
   :class:`~nuplan_te_planner.scene.Scene`.
 * :mod:`.planner`: :class:`~.planner.TEGameFormerPlanner`, the ``AbstractPlanner`` that ``run_simulation`` runs
   (``planner=te_gameformer``).
-* :mod:`.gpkg`: writes a Synth14 map as a nuPlan GeoPackage (``map.gpkg`` + ``nuplan-maps-v1.0.json``).
+* :mod:`.gpkg`: writes a Synth14 or recorded-log map as a nuPlan GeoPackage, by name, into a maps root.
 * :mod:`.scenario`: Synth14 scenarios as ``AbstractScenario`` over that map, and their scenario builder.
 * :mod:`.simulation`: command lines for nuPlan's ``run_simulation`` with this package's Hydra configs.
+* :mod:`.submission_check`: the leaderboard's gRPC path (submission server + ``RemotePlanner``) beside in-process.
 
 Importing a submodule without the devkit raises :class:`ImportError` with the install hint below; nothing else in the
 project imports this package.

@@ -13,7 +13,7 @@ back from protobuf. Here the two are processes on localhost, started exactly so:
 2. the server (:class:`SubmissionServer`) starts as a child process on a free port with ``NUPLAN_DATA_ROOT=<out>``;
    its log is kept as ``<out>/submission_server.log``; it is stopped in every case, also when the simulation fails;
 3. per challenge, ``run_simulation`` with ``planner=remote_planner`` (``worker=sequential``: the server holds one
-   planner at a time, as one leaderboard container does) and the same with the preset in-process;
+   planner at a time, as one leaderboard container does), and beside it the same with the preset in-process;
 4. per scenario, the two scores and the largest distance between the trajectories the two runs returned
    (:func:`compare_runs`).
 
@@ -39,6 +39,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -348,10 +349,14 @@ def submission_check(
     scenario_types: Optional[Sequence[str]] = None,
     step_timeout_s: Optional[float] = None,
     torch_threads: Optional[int] = 1,
-    skip_in_process: bool = False,
 ) -> Dict[str, object]:
     """Run the check (module docstring) and return ``{"rows": [ScenarioComparison], "steps": {challenge: {run:
-    step_times}}, "failed": [messages]}``."""
+    step_times}}, "failed": [messages]}``.
+
+    The in-process runs go one challenge after the other beside the remote ones (a thread that waits on their
+    processes), so that both see the same load: on two cores, the remote run's two processes (which take turns)
+    and the in-process run each have about one.
+    """
     out = os.path.abspath(out)
     maps_root = os.path.join(out, "maps")
     os.makedirs(out, exist_ok=True)
@@ -362,28 +367,34 @@ def submission_check(
     )
     env = dict(os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1", **protocol_environment(), **_one_blas_thread())
     result: Dict[str, object] = {"rows": [], "steps": {}, "failed": []}
-    server = SubmissionServer(planner, out, os.path.join(out, "submission_server.log"), overrides=planner_overrides)
     remote_root, local_root = os.path.join(out, "remote"), os.path.join(out, "in_process")
-    with server:
-        env[PORT_VARIABLE] = str(server.port)
+
+    def run(challenge: str, planner_config: str, root: str, overrides: List[str], run_env: Dict[str, str]) -> bool:
+        command = challenge_command(challenge, planner_config, root, maps_root, seed, scenario_types, overrides)
+        print(" ".join(shlex.quote(part) for part in command), flush=True)
+        return subprocess.run(command, env=run_env).returncode == 0
+
+    def run_in_process() -> None:
         for challenge in challenges:
-            command = challenge_command(
-                challenge, REMOTE_PLANNER, remote_root, maps_root, seed, scenario_types, remote_overrides
-            )
-            print(" ".join(shlex.quote(part) for part in command), flush=True)
-            if subprocess.run(command, env=env).returncode:
-                result["failed"].append(f"{challenge}: run_simulation through RemotePlanner failed")
-            if not server.alive():
-                result["failed"].append(f"{challenge}: the submission server died:\n{server.log_tail()}")
-                break
-    for challenge in challenges:
-        if not skip_in_process:
-            command = challenge_command(
-                challenge, planner, local_root, maps_root, seed, scenario_types, planner_overrides
-            )
-            print(" ".join(shlex.quote(part) for part in command), flush=True)
-            if subprocess.run(command, env=env).returncode:
+            if not run(challenge, planner, local_root, planner_overrides, env):
                 result["failed"].append(f"{challenge}: the in-process run_simulation failed")
+
+    beside = threading.Thread(target=run_in_process, name="in-process runs")
+    server = SubmissionServer(planner, out, os.path.join(out, "submission_server.log"), overrides=planner_overrides)
+    try:
+        with server:
+            beside.start()
+            remote_env = dict(env, **{PORT_VARIABLE: str(server.port)})
+            for challenge in challenges:
+                if not run(challenge, REMOTE_PLANNER, remote_root, remote_overrides, remote_env):
+                    result["failed"].append(f"{challenge}: run_simulation through RemotePlanner failed")
+                if not server.alive():
+                    result["failed"].append(f"{challenge}: the submission server died:\n{server.log_tail()}")
+                    break
+    finally:
+        if beside.is_alive():
+            beside.join()
+    for challenge in challenges:
         local_dir, remote_dir = os.path.join(local_root, challenge), os.path.join(remote_root, challenge)
         try:
             rows, steps = compare_in_child(challenge, local_dir, remote_dir, planner, env)

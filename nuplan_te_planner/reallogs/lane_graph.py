@@ -15,7 +15,8 @@ connectivity, some not; none gives nuPlan's roadblocks (lane groups). What is mi
 * **Connectors** (lanes inside intersections): the source's flag where it has one; otherwise a lane is a connector
   when it leaves a fork (its predecessor has several successors) or ends a merge (it has several predecessors) and
   is short (at most ``max_connector_length_m``). As in nuPlan, a connector leaves a lane and enters a lane: one that
-  starts or ends nowhere (the map's border) or at another connector is kept as a lane.
+  starts or ends nowhere (the map's border) or at another connector is kept as a lane. The connectors' areas are
+  the map's intersections (nuPlan's metrics and IDM agents ask whether a point is in one).
 
 Everything here is in the log's global frame, metres, radians.
 """
@@ -318,6 +319,10 @@ def build_map(
         crosswalks=PolylineSet.from_arrays([r for r in (_valid_ring(c) for c in extras.crosswalks) if r is not None]),
         carparks=PolylineSet.from_arrays([r for r in (_valid_ring(c) for c in extras.carparks) if r is not None]),
         road_segments=PolylineSet.from_arrays(road_segments),
+        # nuPlan's intersections hold its lane connectors, and its metrics (time to collision, the route of the
+        # progress metrics) and IDM agents ask whether a point is in one: a recorded map's are its connectors' areas,
+        # so that nuPlan's test and the devkit-free metrics' (the centre on a connector) agree
+        intersections=PolylineSet.from_arrays([rings[k] for k in np.flatnonzero(is_connector)]),
         stop_lines=PolylineSet.from_arrays([ring for ring, _ in stop_pairs]),
         stop_line_lanes=tuple(lane for _, lane in stop_pairs),
     )
