@@ -32,7 +32,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from nuplan_te_planner.devkit.simulation import simulation_command
+from nuplan_te_planner.devkit.simulation import one_blas_thread_environment, simulation_command
 
 PDM_CLOSED = "pdm_closed_planner"  # its config name
 PDM_CLOSED_NAME = "PDMClosedPlanner"  # the name nuPlan's reports give it (the planner's name())
@@ -147,9 +147,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             scenario_builder=builder,
             scenario_filter=scenario_filter,
         )
-        env = dict(os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1")
-        for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):  # one BLAS thread per worker
-            env.setdefault(name, "1")
+        env = dict(os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1", **one_blas_thread_environment())
         print(" ".join(shlex.quote(part) for part in command), flush=True)
         status = subprocess.run(command, env=env).returncode
         if status:

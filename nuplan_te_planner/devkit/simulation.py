@@ -9,6 +9,7 @@ so its two entries are repeated.
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from pathlib import Path
 from typing import List, Optional, Sequence
@@ -37,15 +38,27 @@ def search_path_override(extra: Sequence[str] = ()) -> str:
     return f"hydra.searchpath=[{', '.join(entries)}]"
 
 
-def run_simulation_script() -> str:
-    """Path of the devkit's ``run_simulation.py``; :raises ImportError: without the devkit."""
+def devkit_script(module: str = "nuplan.planning.script.run_simulation") -> str:
+    """Path of one of the devkit's scripts (default ``run_simulation.py``); :raises ImportError: without the devkit."""
     try:
-        spec = importlib.util.find_spec("nuplan.planning.script.run_simulation")
+        spec = importlib.util.find_spec(module)
     except ModuleNotFoundError:
         spec = None
     if spec is None or spec.origin is None:
         raise ImportError(DEVKIT_HINT)
     return spec.origin
+
+
+def run_simulation_script() -> str:
+    """Path of the devkit's ``run_simulation.py``; :raises ImportError: without the devkit."""
+    return devkit_script()
+
+
+def one_blas_thread_environment() -> dict:
+    """``OMP`` / ``MKL`` / ``OpenBLAS`` thread counts of 1 for the variables the caller has not set: one BLAS
+    thread per simulation process (nuPlan's workers and this package's benchmarks run one process per core)."""
+    names = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+    return {name: "1" for name in names if name not in os.environ}
 
 
 def simulation_command(

@@ -51,7 +51,12 @@ from nuplan_te_planner.devkit import require_devkit
 
 require_devkit()
 
-from nuplan_te_planner.devkit.simulation import search_path_override, simulation_command  # noqa: E402
+from nuplan_te_planner.devkit.simulation import (  # noqa: E402
+    devkit_script,
+    one_blas_thread_environment,
+    search_path_override,
+    simulation_command,
+)
 
 #: nuPlan's remote planner config (``nuplan/planning/script/config/simulation/planner/remote_planner.yaml``).
 REMOTE_PLANNER = "remote_planner"
@@ -83,22 +88,6 @@ def protocol_environment() -> Dict[str, str]:
     return {}
 
 
-def _one_blas_thread() -> Dict[str, str]:
-    """One BLAS / OpenMP thread per process unless the caller set them (as ``pdm_closed_bench`` runs)."""
-    names = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
-    return {name: "1" for name in names if name not in os.environ}
-
-
-def submission_server_script() -> str:
-    """Path of the devkit's ``run_submission_planner.py``."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("nuplan.planning.script.run_submission_planner")
-    if spec is None or spec.origin is None:
-        raise ImportError("nuplan.planning.script.run_submission_planner is not importable")
-    return spec.origin
-
-
 def server_command(
     planner: str, output_dir: str, overrides: Sequence[str] = (), python: Optional[str] = None
 ) -> List[str]:
@@ -106,7 +95,7 @@ def server_command(
     return [
         python or sys.executable,
         "-u",
-        submission_server_script(),
+        devkit_script("nuplan.planning.script.run_submission_planner"),
         f"output_dir={output_dir}",
         f"planner={planner}",
         search_path_override(),
@@ -144,7 +133,7 @@ class SubmissionServer:
         return dict(
             os.environ,
             **protocol_environment(),
-            **_one_blas_thread(),
+            **one_blas_thread_environment(),
             **{PORT_VARIABLE: str(self.port), "NUPLAN_DATA_ROOT": self.data_root},
         )
 
@@ -365,7 +354,9 @@ def submission_check(
     remote_overrides = (
         [f"planner.{REMOTE_PLANNER}.compute_trajectory_timeout={step_timeout_s}"] if step_timeout_s is not None else []
     )
-    env = dict(os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1", **protocol_environment(), **_one_blas_thread())
+    env = dict(
+        os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1", **protocol_environment(), **one_blas_thread_environment()
+    )
     result: Dict[str, object] = {"rows": [], "steps": {}, "failed": []}
     remote_root, local_root = os.path.join(out, "remote"), os.path.join(out, "in_process")
 
