@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import signal
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +34,7 @@ from nuplan_te_planner.devkit.scenario import Synth14Scenario, build_scenario  #
 from nuplan_te_planner.features import FeatureBuilder  # noqa: E402
 from nuplan_te_planner.model import GameFormer  # noqa: E402
 from nuplan_te_planner.planner import PlannerConfig  # noqa: E402
+from nuplan_te_planner.step_process import thread_step_process  # noqa: E402
 
 LIGHTS = "starting_straight_traffic_light_intersection_traversal"
 
@@ -440,3 +444,59 @@ def test_scenes_built_step_by_step_equal_scenes_built_afresh(light_scenario):
         for name in ("pose", "velocity", "size"):
             np.testing.assert_array_equal(getattr(ours.agents, name), getattr(fresh.agents, name))
     assert 0 < len(rolling._observations) <= 64
+
+
+# ---------------------------------------------------------------------------------------------- step process
+def _states(trajectory) -> np.ndarray:
+    return np.array(
+        [
+            [s.time_point.time_us, s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading, s.dynamic_car_state.speed]
+            for s in trajectory.get_sampled_trajectory()
+        ]
+    )
+
+
+def test_off_the_main_thread_the_step_runs_in_a_child_process_with_the_same_trajectory(light_scenario):
+    """step_process=auto: a thread-pool worker's planner steps in a process of its own, and drives as in-process."""
+    planner_input = _planner_input(light_scenario)
+    in_process = _initialized(_random_planner(step_process="never", torch_threads=1), light_scenario)
+    expected = _states(in_process.compute_trajectory(planner_input))
+    assert in_process._spec is None and in_process._planner is not None
+
+    got = {}
+
+    def worker():
+        planner = _initialized(_random_planner(torch_threads=1), light_scenario)
+        got["states"] = _states(planner.compute_trajectory(planner_input))
+        got["planner"] = planner
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    thread.join()
+    threaded = got["planner"]
+    assert threaded._spec is not None and threaded._planner is None
+    np.testing.assert_array_equal(got["states"], expected)
+    assert threaded.last_report.agent_decodes == in_process.last_report.agent_decodes
+
+
+def test_a_dead_step_process_gives_a_logged_stop_and_the_next_step_a_new_one(light_scenario, caplog):
+    planner = _initialized(_random_planner(step_process="always", torch_threads=1), light_scenario)
+    planner_input = _planner_input(light_scenario)
+    planner.compute_trajectory(planner_input)
+    child = thread_step_process(planner._spec)
+    os.kill(child.pid, signal.SIGKILL)
+    with caplog.at_level(logging.ERROR, logger="nuplan_te_planner.devkit.planner"):
+        stop = planner.compute_trajectory(planner_input)
+    assert "step process died" in caplog.text
+    speeds = _states(stop)[:, 4]
+    assert speeds[-1] == 0.0 and np.all(np.diff(speeds) <= 1e-9)
+    planner.last_report = None
+    planner.compute_trajectory(planner_input)
+    assert planner.last_report is not None and planner.last_report.agent_decodes > 0
+    assert thread_step_process(planner._spec).pid != child.pid
+    thread_step_process(planner._spec).close()
+
+
+def test_an_unknown_step_process_mode_is_a_clear_error():
+    with pytest.raises(ValueError, match="step_process"):
+        _random_planner(step_process="sometimes")

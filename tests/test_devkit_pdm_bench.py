@@ -30,6 +30,18 @@ def test_both_planners_run_in_one_call_with_the_same_workers_and_threads(tmp_pat
     assert "worker=sequential" in side_by_side_command(str(tmp_path), "open_loop_boxes", "te_gameformer", 1, 1)
 
 
+def test_each_worker_kind_names_nuplans_worker_config(tmp_path):
+    def worker_parts(kind):
+        command = side_by_side_command(str(tmp_path), "closed_loop_nonreactive_agents", "te", 2, 1, worker_kind=kind)
+        return [part for part in command if part.startswith("worker")]
+
+    assert worker_parts("sequential") == ["worker=sequential"]
+    assert worker_parts("thread_pool") == ["worker=single_machine_thread_pool", "worker.max_workers=2"]
+    assert worker_parts("ray") == ["worker=ray_distributed", "worker.threads_per_node=2"]
+    with pytest.raises(ValueError, match="worker_kind"):
+        worker_parts("processes")
+
+
 def test_the_figures_and_the_ratio_come_from_nuplans_runner_report_and_aggregator(tmp_path):
     rows = []
     for planner, medians in (("te_gameformer_synth14", [0.10, 0.12, 0.30]), (PDM_CLOSED_NAME, [0.20, 0.25, 0.40])):

@@ -19,5 +19,6 @@ te_gameformer_test14_hard_reactive:
   repair_route: true                  # PDM-Closed's route repair at the first step (false: the route as given)
   progress_on_route_only: false       # true: a candidate's progress counts until it leaves the route's lanes (nuPlan's rule)
   float32_states: true                # states rounded to float32, as the leaderboard's protobuf carries them (same trajectory in-process and remote)
+  step_process: auto                  # auto: the step in a process of its own under thread-pool workers (GIL); always | never
   seed: 0                             # torch seed of the random weights (checkpoint_path: random)
   planner_name: te_gameformer_test14_hard_reactive

@@ -15,6 +15,12 @@ is a dependency of this package and no code of theirs is part of it. Example::
     python -m nuplan_te_planner.devkit.pdm_closed_bench --out results/pdm_side_by_side
     python -m nuplan_te_planner.devkit.pdm_closed_bench --data ../shared/reallogs --out results/pdm_reallogs
 
+``--worker`` picks nuPlan's worker, or several in turn (``--worker sequential thread_pool ray``: each run goes to
+``<out>/<worker>/<challenge>`` and one table per worker follows, with the TE / PDM-Closed ratio under each):
+``sequential``; ``thread_pool`` (``single_machine_thread_pool``, ``--workers`` threads of one process, where the
+planners share the interpreter's lock); ``ray`` (``ray_distributed`` with ``--workers`` threads per node: worker
+processes). Without ``--worker``: the thread pool when ``--workers`` > 1, else sequential.
+
 Step figures: per simulation nuPlan keeps the median of its steps' ``compute_trajectory`` time; the table gives the
 median and the 90th percentile of those per-simulation medians over the scenarios, and the mean of the per-simulation
 means.
@@ -35,6 +41,8 @@ import numpy as np
 from nuplan_te_planner.devkit.simulation import one_blas_thread_environment, simulation_command
 
 PDM_CLOSED = "pdm_closed_planner"  # its config name
+#: ``--worker`` choices: nuPlan's worker configs.
+WORKER_KINDS = ("sequential", "thread_pool", "ray")
 PDM_CLOSED_NAME = "PDMClosedPlanner"  # the name nuPlan's reports give it (the planner's name())
 #: tuplan_garage's Hydra config packages (its planner configs and the scenario filters they refer to).
 TUPLAN_GARAGE_SEARCH_PATH = (
@@ -52,14 +60,23 @@ def side_by_side_command(
     overrides: Sequence[str] = (),
     scenario_builder: str = "synth14",
     scenario_filter: str = "synth14",
+    worker_kind: Optional[str] = None,
 ) -> List[str]:
     """The ``run_simulation`` argv that runs the TE preset and PDM-Closed on the same scenarios and workers; the
-    output goes to ``<out>/<challenge>`` (nuPlan's aggregator only scores metric files whose path names it)."""
-    worker = (
-        ["worker=sequential"]
-        if workers <= 1
-        else ["worker=single_machine_thread_pool", f"worker.max_workers={workers}"]
-    )
+    output goes to ``<out>/<challenge>`` (nuPlan's aggregator only scores metric files whose path names it).
+
+    :param worker_kind: one of :data:`WORKER_KINDS` (None: ``thread_pool`` when ``workers`` > 1, else
+        ``sequential``); ``workers`` is the thread pool's threads or Ray's threads per node.
+    """
+    if worker_kind is None:
+        worker_kind = "thread_pool" if workers > 1 else "sequential"
+    if worker_kind not in WORKER_KINDS:
+        raise ValueError(f"worker_kind must be one of {WORKER_KINDS}, got {worker_kind!r}")
+    worker = {
+        "sequential": ["worker=sequential"],
+        "thread_pool": ["worker=single_machine_thread_pool", f"worker.max_workers={workers}"],
+        "ray": ["worker=ray_distributed", f"worker.threads_per_node={workers}"],
+    }[worker_kind]
     return simulation_command(
         challenge,
         planner=f"[{te_planner},{PDM_CLOSED}]",
@@ -118,7 +135,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--out", default="results/pdm_side_by_side")
     parser.add_argument("--challenge", default="closed_loop_nonreactive_agents")
     parser.add_argument("--te-planner", default="te_gameformer_synth14", help="the TE planner's preset")
-    parser.add_argument("--workers", type=int, default=2, help="nuPlan's thread-pool workers (1: sequential)")
+    parser.add_argument(
+        "--workers", type=int, default=2, help="the thread pool's threads / Ray's threads per node (default 2)"
+    )
+    parser.add_argument(
+        "--worker",
+        nargs="+",
+        choices=WORKER_KINDS,
+        default=None,
+        help="nuPlan's worker(s), run in turn (default: thread_pool when --workers > 1, else sequential)",
+    )
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads of the TE planner")
     parser.add_argument("--read-only", action="store_true", help="only read the results of an earlier run")
     parser.add_argument(
@@ -130,7 +156,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     )
     parser.add_argument("overrides", nargs="*", help="further Hydra overrides, verbatim")
     args = parser.parse_args(argv)
-    if not args.read_only:
+    # one worker: its run in <out>/<challenge> (as before --worker existed); several: <out>/<worker>/<challenge>
+    kinds = args.worker or [None]
+    outs = {kind: args.out if len(kinds) == 1 else os.path.join(args.out, kind) for kind in kinds}
+    for kind in kinds:
+        if args.read_only:
+            continue
         builder, scenario_filter, overrides = "synth14", "synth14", list(args.overrides)
         if args.data:
             builder = scenario_filter = "reallogs"
@@ -138,7 +169,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             if args.challenge == "open_loop_boxes":
                 overrides.append("scenario_builder.min_future_s=8.0")
         command = side_by_side_command(
-            args.out,
+            outs[kind],
             args.challenge,
             args.te_planner,
             args.workers,
@@ -146,13 +177,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             overrides,
             scenario_builder=builder,
             scenario_filter=scenario_filter,
+            worker_kind=kind,
         )
         env = dict(os.environ, NUPLAN_SIMULATION_ALLOW_ANY_BUILDER="1", **one_blas_thread_environment())
         print(" ".join(shlex.quote(part) for part in command), flush=True)
         status = subprocess.run(command, env=env).returncode
         if status:
             return status
-    print(format_table(read_results(os.path.join(args.out, args.challenge)), args.te_planner))
+    for kind in kinds:
+        if kind is not None:
+            threads = "" if kind == "sequential" else f" ({args.workers} threads)"
+            print(f"\n### worker: {kind}{threads}")
+        print(format_table(read_results(os.path.join(outs[kind], args.challenge)), args.te_planner))
     return 0
 
 

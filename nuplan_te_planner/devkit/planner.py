@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import threading
 from dataclasses import replace
 from typing import List, Optional, Sequence, Type
 
@@ -43,10 +44,15 @@ from nuplan.planning.simulation.trajectory.interpolated_trajectory import Interp
 from nuplan_te_planner.control import VehicleParameters  # noqa: E402
 from nuplan_te_planner.devkit.route_graph import repair_nuplan_route  # noqa: E402
 from nuplan_te_planner.devkit.scene_builder import SceneBuilder  # noqa: E402
-from nuplan_te_planner.model import GameFormer  # noqa: E402
 from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT, resolve_checkpoint  # noqa: E402
 from nuplan_te_planner.planner import PlannedTrajectory, PlannerConfig, PlanReport, TEPlanner, straight_stop  # noqa: E402
 from nuplan_te_planner.route import RouteRepair  # noqa: E402
+from nuplan_te_planner.step_process import (  # noqa: E402
+    STEP_PROCESS_MODES,
+    PlannerSpec,
+    StepProcessDied,
+    thread_step_process,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -123,6 +129,11 @@ class TEGameFormerPlanner(AbstractPlanner):
     :param float32_states: return states rounded to float32 (:func:`to_ego_states`; default True), the precision in
         which the leaderboard's ``RemotePlanner`` receives them, so that a simulation drives the same trajectory
         in-process and through the submission server (about 1e-5 m at 100 m from the map's origin).
+    :param step_process: where the step runs (:mod:`nuplan_te_planner.step_process`): ``auto`` (default) in a
+        child process of its own when the planner is set up off the main thread (nuPlan's
+        ``single_machine_thread_pool``, a gRPC server's threads), where the other threads' Python would otherwise
+        hold up every torch and numpy call of the step; in-process on the main thread (``sequential``,
+        ``ray_distributed``). ``always`` / ``never`` force it. Same trajectories either way.
     """
 
     requires_scenario: bool = False
@@ -146,7 +157,10 @@ class TEGameFormerPlanner(AbstractPlanner):
         config: Optional[PlannerConfig] = None,
         progress_on_route_only: bool = False,
         float32_states: bool = True,
+        step_process: str = "auto",
     ) -> None:
+        if step_process not in STEP_PROCESS_MODES:
+            raise ValueError(f"step_process must be one of {STEP_PROCESS_MODES}, got {step_process!r}")
         base = config or PlannerConfig()
         self.config = replace(
             base,
@@ -167,8 +181,10 @@ class TEGameFormerPlanner(AbstractPlanner):
         self.repair_route = bool(repair_route)
         self.seed = int(seed)
         self.float32_states = bool(float32_states)
+        self.step_process = str(step_process)
         self._name = str(planner_name)
-        self._planner: Optional[TEPlanner] = None
+        self._planner: Optional[TEPlanner] = None  # the in-process step
+        self._spec: Optional[PlannerSpec] = None  # the step in this thread's child process
         self._scenes: Optional[SceneBuilder] = None
         self._route_pending = False  # the route still awaits its repair (the ego's position comes with the first input)
         self.route_repair: Optional[RouteRepair] = None  # what the repair did in this scenario
@@ -183,10 +199,18 @@ class TEGameFormerPlanner(AbstractPlanner):
 
     def initialize(self, initialization: PlannerInitialization) -> None:
         """Load the model (once per planner object) and set up the scene builder for this scenario's map and route."""
-        if self.torch_threads is not None:
-            torch.set_num_threads(int(self.torch_threads))
-        if self._planner is None:
-            self._planner = self._build_planner()
+        in_child = self.step_process == "always" or (
+            self.step_process == "auto" and threading.current_thread() is not threading.main_thread()
+        )
+        if in_child:
+            self._spec = self._planner_spec()
+            thread_step_process(self._spec)  # started (or reused) now: a checkpoint that cannot load fails here
+        else:
+            if self.torch_threads is not None:
+                torch.set_num_threads(int(self.torch_threads))
+            if self._planner is None:
+                self._planner = self._planner_spec().build()
+            self._spec = None
         self._scenes = SceneBuilder(
             initialization.map_api,
             initialization.route_roadblock_ids,
@@ -197,7 +221,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         self.route_repair = None
 
     def compute_planner_trajectory(self, current_input: PlannerInput) -> AbstractTrajectory:
-        if self._planner is None or self._scenes is None:
+        if (self._planner is None and self._spec is None) or self._scenes is None:
             raise RuntimeError("TEGameFormerPlanner.initialize() must be called before compute_planner_trajectory()")
         ego_state, _ = current_input.history.current_state
         if self._route_pending:
@@ -212,7 +236,16 @@ class TEGameFormerPlanner(AbstractPlanner):
                 "te_gameformer: could not build the scene at iteration %d; stopping", current_input.iteration.index
             )
             return self._stopping_trajectory(ego_state)
-        result = self._planner.plan(scene)
+        if self._spec is None:
+            result = self._planner.plan(scene)
+        else:
+            try:
+                result = thread_step_process(self._spec).plan(scene, self.config.thresholds)
+            except StepProcessDied:  # the simulation must go on: a fresh child serves the next step
+                logger.exception(
+                    "te_gameformer: the step process died at iteration %d; stopping", current_input.iteration.index
+                )
+                return self._stopping_trajectory(ego_state)
         self.last_report = result.report
         for reason in result.report.reasons:
             logger.debug("te_gameformer iteration %d: %s", current_input.iteration.index, reason)
@@ -243,20 +276,23 @@ class TEGameFormerPlanner(AbstractPlanner):
         if self._planner is not None:
             self._planner.set_thresholds(self.config.thresholds)
 
-    def _build_planner(self) -> TEPlanner:
-        """The checkpoint named, else ``$TE_GAMEFORMER_CHECKPOINT``, else the shipped Synth14 one (logged: it is not
-        a nuPlan model); ``random``: random weights from ``seed`` (logged)."""
+    def _planner_spec(self) -> PlannerSpec:
+        """What builds the step's planner: the checkpoint named, else ``$TE_GAMEFORMER_CHECKPOINT``, else the
+        shipped Synth14 one (logged: it is not a nuPlan model); ``random``: random weights from ``seed`` (logged)."""
         path = resolve_checkpoint(self.checkpoint_path)
-        if path is None:
-            torch.manual_seed(self.seed)
-            return TEPlanner(GameFormer().eval(), config=self.config)
-        if os.path.abspath(path) == str(SHIPPED_CHECKPOINT):
+        if path is not None and os.path.abspath(path) == str(SHIPPED_CHECKPOINT):
             logger.warning(
                 "te_gameformer: running the shipped Synth14 checkpoint (%s), trained on synthetic scenes, not on "
                 "nuPlan; set planner.<name>.checkpoint_path or TE_GAMEFORMER_CHECKPOINT to a nuPlan-trained state dict",
                 path,
             )
-        return TEPlanner(checkpoint_path=path, config=self.config)
+        return PlannerSpec(
+            path,
+            self.config,
+            seed=self.seed,
+            torch_threads=self.torch_threads,
+            log_level=logging.getLogger("nuplan_te_planner").getEffectiveLevel(),
+        )
 
     def _stopping_trajectory(self, ego_state: EgoState) -> AbstractTrajectory:
         rear = ego_state.rear_axle
