@@ -220,6 +220,11 @@ def thread_step_process(spec: PlannerSpec) -> StepProcess:
         if child is not None:
             logger.warning("te_planner: the step process %d of this thread is gone; starting another", child.pid)
         child = children[key] = StepProcess(spec)
+        logger.info(
+            "te_planner: the planner step of thread %s runs in step process %d",
+            threading.current_thread().name,
+            child.pid,
+        )
     return child
 
 

@@ -37,7 +37,9 @@ def test_train_bench_times_the_padded_loop_against_the_streaming_trainer(capsys)
 def test_planner_bench_times_every_stage_on_sparse_and_dense_scenes_and_the_trim(capsys):
     from nuplan_te_planner.benchmarks import planner_bench
 
-    planner_bench.main(["--runs", "1", "--warmup", "0", "--synth14-runs", "1", "--types", "changing_lane"])
+    planner_bench.main(
+        ["--runs", "1", "--warmup", "0", "--synth14-runs", "1", "--types", "changing_lane", "--thread-runs", "0"]
+    )
     out = capsys.readouterr().out
     assert "Synth14 model stage" in out and "trimmed / padded" in out
     rows = {line.split()[0] + " " + line.split()[1]: line for line in out.splitlines() if line.strip()}
@@ -49,6 +51,31 @@ def test_planner_bench_times_every_stage_on_sparse_and_dense_scenes_and_the_trim
     stage_cells = dense[0].split()[5:]  # features ... total, total p90
     assert len(stage_cells) == len(planner_bench.STAGE_COLUMNS) + 1 and all(float(c) >= 0 for c in stage_cells)
     assert "/ traffic 20 step median" in out
+
+
+def test_the_thread_table_times_each_arrangement_and_divides_by_the_step_alone():
+    import threading
+    import time
+
+    from nuplan_te_planner.benchmarks import planner_bench
+
+    calls = []
+
+    def make_step():
+        def step():
+            calls.append(threading.get_ident())
+            time.sleep(0.002)
+
+        return step
+
+    threads_before = threading.active_count()
+    samples = planner_bench.bench_threads(make_step, runs=3)
+    assert list(samples) == ["alone", "two planners, two threads", "beside a Python-busy thread"]
+    assert [len(v) for v in samples.values()] == [3, 6, 3] and len(set(calls)) == 2  # the pair ran in two threads
+    assert all(ms >= 2.0 for v in samples.values() for ms in v)
+    assert threading.active_count() == threads_before  # the busy thread stopped
+    table = planner_bench.format_threads({"in-process": samples, "step process": samples})
+    assert table.splitlines()[1].count("( 1.00x)") == 2  # the step alone is the unit
 
 
 def test_revision_ab_times_a_revision_against_the_working_tree_on_the_same_inputs(capsys):

@@ -9,6 +9,11 @@ three candidate sources); ``--checkpoint PATH`` another state dict, ``--checkpoi
 (``torch.manual_seed(0)``): latency depends on the weights only through who the gate freezes.
 Prints the median and 90th percentile of each stage over ``--runs`` steps after ``--warmup`` steps.
 
+Then the step beside other threads (``--thread-runs`` steps per row; skipped with 0): ``traffic_scene(20)``, 1 torch
+thread, the step alone, two planners in two threads, and one planner beside a thread that computes in Python (what
+nuPlan's own simulation does in the thread next to a planner under ``single_machine_thread_pool``), each in-process
+and in a step process of its own (:mod:`nuplan_te_planner.step_process`), with each row's ratio to the step alone.
+
 Then the model stage on Synth14 scenes (seed 0, log step 50 of each type, or ``--types``), with the model's padding
 trim (the default) and without, alternated step by step: ``traffic_scene`` fills every input slot, Synth14 frames
 hold 2-26 lanes and 0-11 agents of the 40 and 20 the inputs are padded to.
@@ -20,9 +25,12 @@ import argparse
 import copy
 import logging
 import statistics
+import threading
+import time
 from dataclasses import replace
-from typing import Dict, List
+from typing import Callable, Dict, List
 
+import numpy as np
 import torch
 
 from nuplan_te_planner.model import GameFormer
@@ -87,6 +95,97 @@ def format_tables(samples: Dict[str, Dict[str, List[float]]], device: str) -> st
     return "\n".join(lines)
 
 
+def python_busy_loop(stop: threading.Event) -> None:
+    """Python work until ``stop``: small numpy operations and plain Python (neither lets go of the GIL), as a
+    simulation's bookkeeping in the thread next to a planner does."""
+    pose = np.zeros(3)
+    while not stop.is_set():
+        for _ in range(50):
+            pose = np.add(pose, 1e-3)
+        sum(k * k for k in range(100))
+
+
+def _steps_ms(step: Callable[[], object], runs: int) -> List[float]:
+    samples = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        step()
+        samples.append((time.perf_counter() - start) * 1000.0)
+    return samples
+
+
+def bench_threads(make_step: Callable[[], Callable[[], object]], runs: int) -> Dict[str, List[float]]:
+    """Step wall times [ms] of ``make_step()``'s step: alone, two planners in two threads (both threads' steps),
+    and beside :func:`python_busy_loop` in another thread."""
+    step = make_step()
+    other = make_step()
+    step()
+    other()  # warm-up
+    samples = {"alone": _steps_ms(step, runs)}
+    pair: List[float] = []
+
+    def run_other() -> None:
+        pair.extend(_steps_ms(other, runs))
+
+    thread = threading.Thread(target=run_other)
+    thread.start()
+    pair.extend(_steps_ms(step, runs))
+    thread.join()
+    samples["two planners, two threads"] = pair
+    stop = threading.Event()
+    busy = threading.Thread(target=python_busy_loop, args=(stop,))
+    busy.start()
+    try:
+        samples["beside a Python-busy thread"] = _steps_ms(step, runs)
+    finally:
+        stop.set()
+        busy.join()
+    return samples
+
+
+def format_threads(rows: Dict[str, Dict[str, List[float]]]) -> str:
+    """Per arrangement, each placement's step median [ms] and its ratio to the same placement alone."""
+    placements = list(rows)
+    arrangements = list(next(iter(rows.values())))
+    lines = [f"{'step beside other threads':>28} " + " ".join(f"{p:>24}" for p in placements)]
+    for arrangement in arrangements:
+        cells = []
+        for placement in placements:
+            median = statistics.median(rows[placement][arrangement])
+            alone = statistics.median(rows[placement]["alone"])
+            cells.append(f"{median:9.1f} ms ({median / alone:5.2f}x)")
+        lines.append(f"{arrangement:>28} " + " ".join(f"{c:>24}" for c in cells))
+    return "\n".join(lines)
+
+
+def thread_rows(checkpoint, config: PlannerConfig, runs: int) -> Dict[str, Dict[str, List[float]]]:
+    """:func:`bench_threads` with the step in-process and in a step process, on ``traffic_scene(20)``."""
+    from nuplan_te_planner.model.checkpoint import resolve_checkpoint
+    from nuplan_te_planner.step_process import PlannerSpec, StepProcess
+
+    scene = traffic_scene(20)
+    path = None if checkpoint == RANDOM_WEIGHTS else resolve_checkpoint(checkpoint)
+    spec = PlannerSpec(path, config, seed=0, torch_threads=1)
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    children: List[StepProcess] = []
+
+    def in_process() -> Callable[[], object]:
+        planner = spec.build()
+        return lambda: planner.plan(scene)
+
+    def in_step_process() -> Callable[[], object]:
+        children.append(StepProcess(spec))
+        return lambda child=children[-1]: child.plan(scene)
+
+    try:
+        return {"in-process": bench_threads(in_process, runs), "step process": bench_threads(in_step_process, runs)}
+    finally:
+        for child in children:
+            child.close()
+        torch.set_num_threads(threads_before)
+
+
 def bench_trim(planner: TEPlanner, types: List[str], runs: int) -> Dict[bool, List[float]]:
     """Model-stage milliseconds of each Synth14 scene, trim on and off alternated (same outputs either way)."""
     from nuplan_te_planner.scenarios.families import generate
@@ -119,6 +218,9 @@ def main(argv=None) -> None:
     )
     parser.add_argument("--synth14-runs", type=int, default=5, help="steps per Synth14 scene and trim setting")
     parser.add_argument("--types", nargs="+", default=None, help="Synth14 types (default: all 14)")
+    parser.add_argument(
+        "--thread-runs", type=int, default=5, help="steps per row of the table beside other threads (0: skip it)"
+    )
     args = parser.parse_args(argv)
     logging.getLogger("nuplan_te_planner").setLevel(logging.ERROR)
     torch.set_num_threads(args.threads)
@@ -141,6 +243,9 @@ def main(argv=None) -> None:
         on_gpu = TEPlanner(copy.deepcopy(planner.model), config=replace(config, device="cuda"))
         print(f"\nCUDA ({torch.cuda.get_device_name(0)}):\n")
         print(format_tables(bench(scenes, on_gpu, args.warmup, args.runs), "cuda"))
+    if args.thread_runs > 0:
+        print(f"\ntraffic 20, 1 torch thread, {args.thread_runs} steps per row:\n")
+        print(format_threads(thread_rows(args.checkpoint, config, args.thread_runs)))
     from nuplan_te_planner.scenarios.families import FAMILIES
 
     types = args.types or sorted(FAMILIES)
