@@ -9,7 +9,7 @@ thread pays one hand-off per step (the wait on the pipe), whatever the other thr
 settings are left alone.
 
 :class:`StepProcess` runs a :class:`~nuplan_te_planner.planner.TEPlanner` built from a :class:`PlannerSpec` in a
-child Python (``python -m nuplan_te_planner.step_process``; the host's ``__main__`` is not re-imported) and answers
+child Python (this module's :func:`main`; the host's ``__main__`` is not re-imported) and answers
 ``plan(scene)`` with the same :class:`~nuplan_te_planner.planner.PlanResult` the planner gives in-process (the same
 code on the same inputs with the same torch threads: the same floats). Messages are length-prefixed pickles over
 the child's stdin / stdout, between this process and the child it started, never from elsewhere.
@@ -47,6 +47,13 @@ STEP_PROCESS_MODES = ("auto", "always", "never")
 SPEC_THRESHOLDS = object()
 
 _HEADER = struct.Struct("<Q")
+#: Where this package was imported from: the child finds it there too, after its own path (a host that put the
+#: package on ``sys.path`` by hand gets the same package; an installed one is found first either way).
+_PACKAGE_PARENT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_CHILD_MAIN = (
+    "import sys; sys.path.append({package_parent!r}); "
+    "from nuplan_te_planner.step_process import main; sys.exit(main())"
+)
 #: Seconds to wait for a child to finish after its pipe closed, before it is killed.
 _EXIT_GRACE_S = 5.0
 
@@ -131,7 +138,7 @@ class StepProcess:
         self._thresholds: Optional[Tuple[float, ...]] = spec.config.thresholds
         self._lock = threading.Lock()  # one message exchange at a time
         self._process = subprocess.Popen(
-            [sys.executable, "-m", "nuplan_te_planner.step_process"],
+            [sys.executable, "-c", _CHILD_MAIN.format(package_parent=_PACKAGE_PARENT)],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             env=dict(os.environ),
