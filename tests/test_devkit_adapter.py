@@ -484,6 +484,7 @@ def test_a_dead_step_process_gives_a_logged_stop_and_the_next_step_a_new_one(lig
     planner_input = _planner_input(light_scenario)
     planner.compute_trajectory(planner_input)
     child = thread_step_process(planner._spec)
+    assert planner._child is child
     os.kill(child.pid, signal.SIGKILL)
     with caplog.at_level(logging.ERROR, logger="nuplan_te_planner.devkit.planner"):
         stop = planner.compute_trajectory(planner_input)

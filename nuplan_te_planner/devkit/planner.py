@@ -50,6 +50,7 @@ from nuplan_te_planner.route import RouteRepair  # noqa: E402
 from nuplan_te_planner.step_process import (  # noqa: E402
     STEP_PROCESS_MODES,
     PlannerSpec,
+    StepProcess,
     StepProcessDied,
     thread_step_process,
 )
@@ -184,7 +185,8 @@ class TEGameFormerPlanner(AbstractPlanner):
         self.step_process = str(step_process)
         self._name = str(planner_name)
         self._planner: Optional[TEPlanner] = None  # the in-process step
-        self._spec: Optional[PlannerSpec] = None  # the step in this thread's child process
+        self._spec: Optional[PlannerSpec] = None  # the step in this thread's child process ...
+        self._child: Optional[StepProcess] = None  # ... which is this one (looked up again once it died)
         self._scenes: Optional[SceneBuilder] = None
         self._route_pending = False  # the route still awaits its repair (the ego's position comes with the first input)
         self.route_repair: Optional[RouteRepair] = None  # what the repair did in this scenario
@@ -204,13 +206,13 @@ class TEGameFormerPlanner(AbstractPlanner):
         )
         if in_child:
             self._spec = self._planner_spec()
-            thread_step_process(self._spec)  # started (or reused) now: a checkpoint that cannot load fails here
+            self._child = thread_step_process(self._spec)  # started or reused now: a bad checkpoint fails here
         else:
             if self.torch_threads is not None:
                 torch.set_num_threads(int(self.torch_threads))
             if self._planner is None:
                 self._planner = self._planner_spec().build()
-            self._spec = None
+            self._spec = self._child = None
         self._scenes = SceneBuilder(
             initialization.map_api,
             initialization.route_roadblock_ids,
@@ -239,8 +241,10 @@ class TEGameFormerPlanner(AbstractPlanner):
         if self._spec is None:
             result = self._planner.plan(scene)
         else:
+            if not self._child.alive:  # died at an earlier step: this thread's next child
+                self._child = thread_step_process(self._spec)
             try:
-                result = thread_step_process(self._spec).plan(scene, self.config.thresholds)
+                result = self._child.plan(scene, self.config.thresholds)
             except StepProcessDied:  # the simulation must go on: a fresh child serves the next step
                 logger.exception(
                     "te_gameformer: the step process died at iteration %d; stopping", current_input.iteration.index
