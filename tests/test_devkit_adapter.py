@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import pickle
 import signal
 import threading
 from pathlib import Path
@@ -475,6 +476,10 @@ def test_off_the_main_thread_the_step_runs_in_a_child_process_with_the_same_traj
     thread.join()
     threaded = got["planner"]
     assert threaded._spec is not None and threaded._planner is None
+    # nuPlan pickles the planner into every simulation log: the copy holds no pipe and finds a step process again
+    copy = pickle.loads(pickle.dumps(threaded))
+    assert copy._child is None
+    np.testing.assert_array_equal(_states(copy.compute_trajectory(planner_input)), expected)
     np.testing.assert_array_equal(got["states"], expected)
     assert threaded.last_report.agent_decodes == in_process.last_report.agent_decodes
 

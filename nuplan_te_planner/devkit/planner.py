@@ -192,6 +192,13 @@ class TEGameFormerPlanner(AbstractPlanner):
         self.route_repair: Optional[RouteRepair] = None  # what the repair did in this scenario
         self.last_report: Optional[PlanReport] = None
 
+    def __getstate__(self) -> dict:
+        """Without the step process (a pipe and a lock): nuPlan pickles the planner into its simulation logs, and for
+        its workers; a copy looks its thread's step process up at its next step."""
+        state = self.__dict__.copy()
+        state["_child"] = None
+        return state
+
     # ------------------------------------------------------------------------------------------ AbstractPlanner
     def name(self) -> str:
         return self._name
@@ -241,7 +248,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         if self._spec is None:
             result = self._planner.plan(scene)
         else:
-            if not self._child.alive:  # died at an earlier step: this thread's next child
+            if self._child is None or not self._child.alive:  # unpickled, or died at an earlier step
                 self._child = thread_step_process(self._spec)
             try:
                 result = self._child.plan(scene, self.config.thresholds)
