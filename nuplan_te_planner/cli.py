@@ -9,6 +9,7 @@ te-planner nuplan --scenario-builder reallogs --data DIR --planner te_gameformer
 te-planner crosscheck DIR [--planner NAME]   (our metrics on nuPlan's own simulation logs, next to nuPlan's scores)
 te-planner submission-check --challenge all --seed 0 --out DIR   (the leaderboard's gRPC path beside in-process)
 te-planner dataset --out DIR [--seeds 1000 30] [--stride 5]   (Synth14 training samples, GameFormer-Planner's layout)
+te-planner dataset --source reallogs --data DIR [DIR ...] --out DIR [--test-groups G ...]   (samples of recorded logs)
 te-planner nuplan-dataset --scenario-builder nuplan --scenario-filter F --out DIR [OVERRIDE ...]   (needs the devkit)
 te-planner calibrate --checkpoint C --samples DIR --fractions 0.3 0.3   (TE thresholds for a checkpoint)
 te-planner train --train DIR [--valid DIR] --out DIR [--epochs 20] ...   (GameFormer by imitation; state dicts)
@@ -213,6 +214,10 @@ def _submission_check(args: argparse.Namespace) -> int:
 
 
 def _dataset(args: argparse.Namespace) -> int:
+    if args.source == "reallogs":
+        return _reallog_dataset(args)
+    if args.data:
+        raise ValueError("--data is for --source reallogs (Synth14 samples are generated from --seeds)")
     from nuplan_te_planner.scenarios.families import FAMILIES
     from nuplan_te_planner.training.samples import export_synth14
 
@@ -226,6 +231,41 @@ def _dataset(args: argparse.Namespace) -> int:
         f"{done.written} samples written, {done.existing} already there ({len(names)} types x seeds "
         f"{first}..{first + count - 1}, every {args.stride} steps) in {args.out}"
     )
+    return 0
+
+
+def _reallog_dataset(args: argparse.Namespace) -> int:
+    import os
+
+    from nuplan_te_planner.training.reallog_samples import (
+        RealLogSampleConfig,
+        SplitRule,
+        export_reallogs,
+        export_table,
+    )
+
+    if not args.data:
+        raise ValueError("te-planner dataset --source reallogs needs --data DIR [DIR ...] (log files or folders)")
+    rule = SplitRule(
+        valid_groups=tuple(args.valid_groups),
+        test_groups=tuple(args.test_groups),
+        train_groups=tuple(args.train_groups),
+        valid_share=args.valid_share,
+        test_share=args.test_share,
+    )
+    config = RealLogSampleConfig(stride=args.stride, min_future_steps=args.min_future_steps)
+    results = export_reallogs(args.data, args.out, config, rule, args.workers)
+    print(export_table(results))
+    splits = {}
+    for r in results:
+        if r.group:
+            splits.setdefault(r.split, set()).add(r.group)
+    for split in ("train", "valid", "test"):
+        print(f"{split}: {', '.join(sorted(splits.get(split, ()))) or '-'}")
+    for r in results:
+        for note in r.notes:
+            print(f"note: {os.path.basename(r.path)}: {note}")
+    print(f"samples in {args.out}/{{train,valid,test}}, one row each in {args.out}/samples.csv")
     return 0
 
 
@@ -275,6 +315,9 @@ def _train(args: argparse.Namespace) -> int:
             settings = torch.load(state_file, map_location="cpu", weights_only=False)["config"]
         config = TrainConfig(**{**settings, **{k: v for k, v in workflow.items() if v is not None}})
         out, train_dir, valid_dir, init = args.resume, run["train"], run["valid"], run["init"]
+        # runs written before mixes were possible name one directory
+        train_dir = [train_dir] if isinstance(train_dir, str) else train_dir
+        valid_dir = [valid_dir] if isinstance(valid_dir, str) else valid_dir
     else:
         if not args.train or not args.out:
             raise ValueError("te-planner train needs --train DIR and --out DIR (or --resume RUN_DIR)")
@@ -299,8 +342,8 @@ def _train(args: argparse.Namespace) -> int:
             **{k: defaults[k] if v is None else v for k, v in workflow.items()},
         )
         out, train_dir, valid_dir, init = args.out, args.train, args.valid, args.init
-    train_set = SampleFiles.from_directory(train_dir, neighbors=config.neighbors)
-    valid_set = SampleFiles.from_directory(valid_dir, neighbors=config.neighbors) if valid_dir else None
+    train_set = SampleFiles.from_directories(train_dir, neighbors=config.neighbors)
+    valid_set = SampleFiles.from_directories(valid_dir, neighbors=config.neighbors) if valid_dir else None
     types = {"train_types": scenario_type_counts(train_set.paths)}
     if valid_set is not None:
         types["valid_types"] = scenario_type_counts(valid_set.paths)
@@ -316,7 +359,8 @@ def _train(args: argparse.Namespace) -> int:
     if not args.resume and lead:
         os.makedirs(out, exist_ok=True)
         with open(os.path.join(out, "run.json"), "w") as f:
-            paths = {k: os.path.abspath(v) if v else None for k, v in (("train", train_dir), ("valid", valid_dir))}
+            dirs = (("train", train_dir), ("valid", valid_dir))
+            paths = {k: [os.path.abspath(d) for d in v] if v else None for k, v in dirs}
             json.dump({**paths, "init": init, "config": asdict(config), **types}, f, indent=1)
     if not args.quiet and lead:
         print(f"{len(train_set)} training samples, {len(valid_set) if valid_set else 0} validation samples")
@@ -351,7 +395,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     gate = GateConfig(freeze_ego=args.freeze_ego, normalization=args.normalization)
     path = resolve_checkpoint(args.checkpoint)
     model = load_gameformer(path, gate=gate) if path else GameFormer(gate=gate).eval()
-    samples = SampleFiles.from_directory(args.samples, neighbors=model.neighbors)
+    samples = SampleFiles.from_directories(args.samples, neighbors=model.neighbors)
     result = calibrate_thresholds(model, samples, args.fractions)
     print(f"thresholds {list(round(t, 4) for t in result.thresholds)} over {len(samples)} samples")
     for k, (share, count) in enumerate(zip(result.frozen_share, result.candidates), start=1):
@@ -391,6 +435,25 @@ def _calibrate(args: argparse.Namespace) -> int:
                 f"| {m['predictor_ade']:.3f} ({cv['predictor_ade']:.3f}) "
                 f"| {m['predictor_miss_rate']:.3f} ({cv['predictor_miss_rate']:.3f}) |"
             )
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from nuplan_te_planner.model import load_gameformer
+    from nuplan_te_planner.model.checkpoint import resolve_checkpoint
+    from nuplan_te_planner.training import SampleFiles
+    from nuplan_te_planner.training.evaluation import evaluation_rows, format_rows
+
+    path = resolve_checkpoint(args.checkpoint)
+    if path is None:
+        raise ValueError("te-planner evaluate needs a checkpoint (the shipped one unless --checkpoint is given)")
+    model = load_gameformer(path)
+    samples = SampleFiles.from_directories(args.samples, neighbors=model.neighbors)
+    thresholds = _thresholds(args.thresholds) if args.thresholds else None
+    rows = evaluation_rows(model, samples, thresholds)
+    gate = f"thresholds {list(thresholds)}" if thresholds else "gate off"
+    print(f"{path}, {gate}, {len(samples)} frames; lengths in metres, 8 s horizon (or the logged part of it)")
+    print(format_rows(rows))
     return 0
 
 
@@ -537,6 +600,28 @@ def build_parser() -> argparse.ArgumentParser:
     sub_check.set_defaults(func=_submission_check)
     data = sub.add_parser("dataset", help="write Synth14 training samples (GameFormer-Planner's processed-data layout)")
     data.add_argument("--out", required=True)
+    data.add_argument(
+        "--source",
+        default="synth14",
+        choices=["synth14", "reallogs"],
+        help="synth14 (generated scenarios) or reallogs (the logs under --data, written to OUT/{train,valid,test})",
+    )
+    data.add_argument("--data", nargs="+", default=None, help="reallogs: log files or folders (searched recursively)")
+    data.add_argument(
+        "--test-groups",
+        nargs="*",
+        default=[],
+        metavar="G",
+        help="reallogs: groups held out for testing (fnmatch patterns on <source>/<file stem>, CommonRoad "
+        "<source>/<location>, e.g. 'ngsim/USA_Lanker' 'nuscenes/*0757')",
+    )
+    data.add_argument("--valid-groups", nargs="*", default=[], metavar="G", help="reallogs: groups for validation")
+    data.add_argument("--train-groups", nargs="*", default=[], metavar="G", help="reallogs: groups kept for training")
+    data.add_argument("--valid-share", type=float, default=0.15, help="reallogs: other groups' share (by hash)")
+    data.add_argument("--test-share", type=float, default=0.15, help="reallogs: other groups' share (by hash)")
+    data.add_argument(
+        "--min-future-steps", type=int, default=10, help="reallogs: logged ego future a sample needs (0.1 s steps)"
+    )
     data.add_argument("--types", nargs="+", default=None, help="scenario types (default: all 14)")
     data.add_argument(
         "--seeds",
@@ -563,7 +648,9 @@ def build_parser() -> argparse.ArgumentParser:
     nds.set_defaults(func=_nuplan_dataset)
     cal = sub.add_parser("calibrate", help="TE thresholds that freeze a chosen share of agents, for a checkpoint")
     cal.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
-    cal.add_argument("--samples", required=True, help="a directory of sample .npz files (te-planner dataset)")
+    cal.add_argument(
+        "--samples", nargs="+", required=True, metavar="DIR", help="sample directories (te-planner dataset)"
+    )
     cal.add_argument("--fractions", type=float, nargs="+", required=True, help="share frozen before each level")
     cal.add_argument("--freeze-ego", action="store_true")
     cal.add_argument("--normalization", default="step", choices=["step", "displacement", "final"])
@@ -572,9 +659,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--by-type", action="store_true", help="also a table per Synth14 scenario type: gate off vs constant velocity"
     )
     cal.set_defaults(func=_calibrate)
+    ev = sub.add_parser(
+        "evaluate", help="a checkpoint's forecasts and plan against constant velocity on samples, per source"
+    )
+    ev.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
+    ev.add_argument("--samples", nargs="+", required=True, metavar="DIR", help="sample directories")
+    ev.add_argument("--thresholds", default=None, help="the TE gate's thresholds, e.g. 30,28 (default: gate off)")
+    ev.set_defaults(func=_evaluate)
     tr = sub.add_parser("train", help="train GameFormer by imitation (GameFormer-Planner's recipe by default)")
-    tr.add_argument("--train", default=None, help="a directory of sample .npz files (read as they are needed)")
-    tr.add_argument("--valid", default=None)
+    tr.add_argument(
+        "--train",
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="directories of sample .npz files, read as needed (several: a mix, e.g. Synth14 and recorded logs)",
+    )
+    tr.add_argument("--valid", nargs="+", default=None, metavar="DIR", help="validation sample directories")
     tr.add_argument("--out", default=None, help="the run directory: state dicts, logs, training state")
     tr.add_argument(
         "--resume", default=None, metavar="RUN_DIR", help="continue a stopped run (its settings, data and state)"

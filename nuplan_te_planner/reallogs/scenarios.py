@@ -83,7 +83,7 @@ def file_stem(path: str) -> str:
     return os.path.splitext(os.path.basename(path))[0]
 
 
-def _spans(observed: np.ndarray) -> Tuple[int, int]:
+def longest_span(observed: np.ndarray) -> Tuple[int, int]:
     """The longest run of True in ``observed`` ``(T,)`` as (first, last) inclusive; (-1, -2) when none."""
     best, start, out = 0, None, (-1, -2)
     for k, v in enumerate(list(observed) + [False]):
@@ -120,7 +120,7 @@ def ego_candidates(log: RecordedLog, config: WindowConfig) -> List[Tuple[int, in
     for k in range(len(tracks)):
         if tracks.agent_type[k] != int(AgentType.VEHICLE):
             continue
-        first, last = _spans(tracks.observed[:, k])
+        first, last = longest_span(tracks.observed[:, k])
         if window_of(first, last, config) is None:
             continue
         travel = float(np.linalg.norm(tracks.pose[last, k, :2] - tracks.pose[first, k, :2]))
@@ -345,7 +345,9 @@ def scenarios_of_log(
     skipped: List[SkippedWindow] = []
     candidates = ego_candidates(log, config)
     if not candidates:
-        longest = max((_spans(log.tracks.observed[:, k]) for k in range(len(log.tracks))), key=lambda s: s[1] - s[0])
+        longest = max(
+            (longest_span(log.tracks.observed[:, k]) for k in range(len(log.tracks))), key=lambda s: s[1] - s[0]
+        )
         needed = (config.min_past_steps + config.min_duration_steps + config.min_future_steps) * DT_S
         skipped.append(
             SkippedWindow(

@@ -1,7 +1,8 @@
 """Training GameFormer by imitation: samples (inputs + logged futures), GameFormer's loss, the training loop.
 
-Devkit-free. Samples come from Synth14 here (:func:`synth14_samples`) and from nuPlan scenarios through
-:mod:`nuplan_te_planner.devkit.training_data`; both write GameFormer-Planner's processed-data layout.
+Devkit-free. Samples come from Synth14 here (:func:`synth14_samples`), from recorded logs
+(:mod:`.reallog_samples`: ScenarioNet and CommonRoad files through :mod:`nuplan_te_planner.reallogs`) and from nuPlan
+scenarios through :mod:`nuplan_te_planner.devkit.training_data`; all write GameFormer-Planner's processed-data layout.
 """
 
 from nuplan_te_planner.training.calibration import Calibration, calibrate_thresholds
@@ -34,6 +35,7 @@ from nuplan_te_planner.training.samples import (
 from nuplan_te_planner.training.trainer import (
     EpochLog,
     TrainConfig,
+    Trainer,
     TrainResult,
     epoch_order,
     evaluate,
@@ -52,6 +54,7 @@ __all__ = [
     "SampleFiles",
     "SampleSet",
     "TrainConfig",
+    "Trainer",
     "TrainResult",
     "TrainingSample",
     "epoch_order",

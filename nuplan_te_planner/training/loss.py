@@ -129,6 +129,38 @@ def imitation_loss(
     return gaussian.mean() + score.mean(), best
 
 
+def last_valid_step(valid: torch.Tensor) -> torch.Tensor:
+    """``(B, T)`` validity -> ``(B,)`` index of each row's last valid step (0 for a row without one)."""
+    steps = torch.arange(valid.shape[-1], device=valid.device)
+    return (valid.bool() * (steps + 1)).amax(-1).sub(1).clamp(min=0)
+
+
+def _planning_parts(
+    plan: torch.Tensor, ego_future: torch.Tensor, ego_future_valid: Optional[torch.Tensor]
+) -> Tuple[MeanParts, MeanParts]:
+    """The plan's smooth-L1 over the logged steps and at the last logged one, as sums and counts (the whole horizon,
+    GameFormer-Planner's terms exactly, when every step is logged)."""
+    if ego_future_valid is None or bool(ego_future_valid.bool().all()):
+        final = plan[:, -1]
+        return (
+            MeanParts(F.smooth_l1_loss(plan, ego_future, reduction="sum"), plan.new_tensor(float(plan.numel()))),
+            MeanParts(
+                F.smooth_l1_loss(final, ego_future[:, -1], reduction="sum"), plan.new_tensor(float(final.numel()))
+            ),
+        )
+    weight = ego_future_valid.to(plan.dtype)  # (B, T)
+    steps = F.smooth_l1_loss(plan, ego_future, reduction="none") * weight[..., None]
+    rows = torch.arange(len(plan), device=plan.device)
+    last = last_valid_step(ego_future_valid)
+    has_any = weight.amax(-1)  # (B,)
+    final = F.smooth_l1_loss(plan[rows, last], ego_future[rows, last], reduction="none") * has_any[:, None]
+    width = plan.shape[-1]
+    return (
+        MeanParts(steps.sum(), weight.sum() * width),
+        MeanParts(final.sum(), has_any.sum() * width),
+    )
+
+
 def planning_loss(plan: torch.Tensor, ego_future: torch.Tensor) -> torch.Tensor:
     """Smooth-L1 of the ``(B, T, 3)`` plan against the logged ``(B, T, 3)`` ego future, plus its final state."""
     return F.smooth_l1_loss(plan, ego_future) + F.smooth_l1_loss(plan[:, -1], ego_future[:, -1])
@@ -154,6 +186,7 @@ def gameformer_loss(
     mask_unobserved: bool = True,
     control_bound_weight: float = 0.0,
     pool: CountPool = ONE_PROCESS,
+    ego_future_valid: Optional[torch.Tensor] = None,
 ) -> Tuple[LossTerms, torch.Tensor]:
     """Sum over game levels of :func:`imitation_loss` plus :func:`planning_loss`, plus ``control_bound_weight`` times
     :func:`control_bound_loss` of ``outputs["plan_controls"]``. Computed in float32 whatever the outputs' dtype.
@@ -162,6 +195,9 @@ def gameformer_loss(
         ``plan_controls`` when ``control_bound_weight`` > 0).
     :param neighbor_future: ``(B, >= N - 1, T, 3)``; rows beyond the decoded neighbours are ignored.
     :param pool: how the means are normalised (:class:`CountPool`; data-parallel training pools the counts).
+    :param ego_future_valid: ``(B, T)`` 1 where the ego's future is logged (recorded logs end): the steps past it
+        are left out of the ego's imitation terms and the planning loss, whose final-state term takes the last
+        logged step. None: every step logged (GameFormer-Planner's terms).
     :return: the loss terms and the last level's ``(B, N)`` best modes.
     """
     levels = sorted(int(k.split("_")[1]) for k in outputs if k.startswith("level_") and k.endswith("_interactions"))
@@ -173,7 +209,8 @@ def gameformer_loss(
     n = outputs[f"level_{levels[0]}_interactions"].shape[1]
     truth = torch.cat([ego_future[:, None], neighbor_future[:, : n - 1]], dim=1).float()  # (B, N, T, 3)
     observed = observed_mask(truth)
-    observed[:, 0] = True  # the ego's logged future is always there (it may stand at its own origin)
+    # the ego's logged future is there wherever the log holds it (it may stand at its own origin: not a padding test)
+    observed[:, 0] = True if ego_future_valid is None else ego_future_valid.bool()
     parts: List[MeanParts] = []
     best = None
     for k in levels:
@@ -185,11 +222,7 @@ def gameformer_loss(
             mask_unobserved,
         )
         parts += [gaussian, score]
-    parts.append(MeanParts(F.smooth_l1_loss(plan, ego_future, reduction="sum"), plan.new_tensor(float(plan.numel()))))
-    final = plan[:, -1]
-    parts.append(
-        MeanParts(F.smooth_l1_loss(final, ego_future[:, -1], reduction="sum"), plan.new_tensor(float(final.numel())))
-    )
+    parts.extend(_planning_parts(plan, ego_future.float(), ego_future_valid))
     if control_bound_weight:
         excess = F.relu(control_excess(outputs["plan_controls"].float())).sum(-1)  # (B, T)
         parts.append(MeanParts(excess.sum(), excess.new_tensor(float(excess.numel()))))

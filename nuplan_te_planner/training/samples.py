@@ -14,7 +14,13 @@ key                         shape               content
 ``ego_agent_future``        ``(80, 3)``         rear axle x [m], y [m], heading [rad] at t = 0.1 .. 8 s, ego frame
 ``neighbor_agents_future``  ``(20, 80, 3)``     box centre x, y, heading of neighbour row ``i`` of the past, ego frame;
                                                 all zero where that agent is not observed at that step
+``ego_agent_future_valid``  ``(80,)``           1 where the ego's future is logged, 0 past the log's end (its rows
+                                                are zero there); optional: a file without it (GameFormer-Planner's,
+                                                Synth14's) has the whole future
 ==========================  ==================  ===========================================================
+
+The last key is this project's addition: recorded logs end, and an ego's future that the log does not hold is masked
+in the loss and the metrics, never invented. GameFormer-Planner's own loader reads the other keys and ignores it.
 
 "Ego frame" is the frame of the current rear-axle pose (x forward, y left), the frame of every model input.
 """
@@ -47,6 +53,8 @@ FILE_KEY_OF_INPUT = {
 }
 TARGET_KEYS = ("ego_agent_future", "neighbor_agents_future")
 FILE_KEYS = tuple(FILE_KEY_OF_INPUT.values()) + TARGET_KEYS
+#: The ego future's validity (80,): optional in a file (missing = all logged), always in a sample read.
+EGO_VALID_KEY = "ego_agent_future_valid"
 
 
 @dataclass(frozen=True)
@@ -64,6 +72,7 @@ def future_targets(
     agent_tokens: Sequence[str],
     agent_future_pose: np.ndarray,
     agent_future_observed: np.ndarray,
+    ego_future_observed: Optional[np.ndarray] = None,
 ) -> Dict[str, np.ndarray]:
     """The targets of one frame in the ego frame of ``anchor_pose``.
 
@@ -73,7 +82,10 @@ def future_targets(
     :param agent_tokens: ``A`` track tokens of the columns below (any order, any superset of the neighbours).
     :param agent_future_pose: ``(80, A, 3)`` box-centre poses, global frame (anything where not observed).
     :param agent_future_observed: ``(80, A)`` bool.
-    :return: ``ego_agent_future (80, 3)`` and ``neighbor_agents_future (20, 80, 3)``, float32.
+    :param ego_future_observed: ``(80,)`` bool, where ``ego_future_pose`` is logged (default: everywhere); the rows
+        past it are zero in the target and 0 in its ``ego_agent_future_valid``.
+    :return: ``ego_agent_future (80, 3)``, ``neighbor_agents_future (20, 80, 3)`` and ``ego_agent_future_valid
+        (80,)``, float32.
     :raises ValueError: on a future shorter than 80 steps or mismatched shapes (the caller picked a frame too close to
         the end of its log).
     """
@@ -88,9 +100,14 @@ def future_targets(
             f"agent futures must be ({TARGET_STEPS}, {a}, 3) and ({TARGET_STEPS}, {a}), got "
             f"{agent_future_pose.shape} and {agent_future_observed.shape}"
         )
+    ego_valid = np.ones(TARGET_STEPS, dtype=bool)
+    if ego_future_observed is not None:
+        ego_valid = np.asarray(ego_future_observed, dtype=bool).reshape(TARGET_STEPS)
+    ego_valid = ego_valid & np.isfinite(ego_future_pose).all(-1)
     ego = np.zeros((TARGET_STEPS, 3), dtype=np.float32)
-    ego[:, :2] = to_ego_frame(ego_future_pose[:, :2], anchor_pose)
-    ego[:, 2] = wrap_angle(ego_future_pose[:, 2] - anchor_pose[2])
+    ego[:, :2] = to_ego_frame(np.nan_to_num(ego_future_pose[:, :2]), anchor_pose)
+    ego[:, 2] = wrap_angle(np.nan_to_num(ego_future_pose[:, 2]) - anchor_pose[2])
+    ego[~ego_valid] = 0.0
 
     rows = len(features.neighbor_index)
     neighbors = np.zeros((rows, TARGET_STEPS, 3), dtype=np.float32)
@@ -105,7 +122,7 @@ def future_targets(
         local[..., 2] = wrap_angle(np.nan_to_num(pose[..., 2]) - anchor_pose[2])
         local[~seen] = 0.0
         neighbors[row_index] = local.transpose(1, 0, 2)
-    return {"ego_agent_future": ego, "neighbor_agents_future": neighbors}
+    return {"ego_agent_future": ego, "neighbor_agents_future": neighbors, EGO_VALID_KEY: ego_valid.astype(np.float32)}
 
 
 def make_sample(
@@ -115,6 +132,8 @@ def make_sample(
 ) -> TrainingSample:
     arrays = {k: features.arrays[k] for k in INPUT_NAMES}
     arrays.update({k: np.asarray(targets[k], dtype=np.float32) for k in TARGET_KEYS})
+    valid = targets.get(EGO_VALID_KEY)
+    arrays[EGO_VALID_KEY] = np.ones(TARGET_STEPS, np.float32) if valid is None else np.asarray(valid, np.float32)
     return TrainingSample(name, arrays)
 
 
@@ -214,14 +233,17 @@ def export_synth14(
 def write_samples(samples: Iterable[TrainingSample], directory: str) -> List[str]:
     """One compressed ``<name>.npz`` per sample with GameFormer-Planner's keys; returns the paths.
 
-    Each file is written under a temporary name and renamed when complete, so an interrupted export never leaves a
-    truncated ``.npz`` behind (a resumed export skips the files that exist).
+    The ego future's validity is written only where the log ends within the horizon (a whole future leaves the file
+    exactly GameFormer-Planner's). Each file is written under a temporary name and renamed when complete, so an
+    interrupted export never leaves a truncated ``.npz`` behind (a resumed export skips the files that exist).
     """
     os.makedirs(directory, exist_ok=True)
     paths = []
     for sample in samples:
         path = os.path.join(directory, f"{sample.name}.npz")
         arrays = {FILE_KEY_OF_INPUT.get(k, k): v for k, v in sample.arrays.items()}
+        if EGO_VALID_KEY in arrays and np.all(arrays[EGO_VALID_KEY] == 1):  # a whole future: GameFormer-Planner's keys
+            del arrays[EGO_VALID_KEY]
         partial = path + ".partial"
         with open(partial, "wb") as f:
             np.savez_compressed(f, **arrays)
@@ -231,6 +253,8 @@ def write_samples(samples: Iterable[TrainingSample], directory: str) -> List[str
 
 
 _KEY_OF = {**FILE_KEY_OF_INPUT, **{k: k for k in TARGET_KEYS}}
+#: The keys of a sample read (:func:`read_sample`, :class:`SampleSet`, :class:`SampleFiles`).
+SAMPLE_KEYS = tuple(_KEY_OF) + (EGO_VALID_KEY,)
 
 
 def sample_paths(directory: str) -> List[str]:
@@ -288,6 +312,10 @@ def read_sample(path: str, neighbors: Optional[int] = None) -> Dict[str, np.ndar
             if missing:
                 raise KeyError(f"{path} lacks {missing}")
             arrays = {name: np.asarray(data[key], dtype=np.float32) for name, key in _KEY_OF.items()}
+            if EGO_VALID_KEY in data:
+                arrays[EGO_VALID_KEY] = np.asarray(data[EGO_VALID_KEY], dtype=np.float32).reshape(TARGET_STEPS)
+            else:  # GameFormer-Planner's and Synth14's files: the whole future is logged
+                arrays[EGO_VALID_KEY] = np.ones(TARGET_STEPS, dtype=np.float32)
     except (OSError, ValueError, EOFError) as error:  # zip / npy errors of a damaged file
         raise ValueError(f"sample file {path!r} is corrupt or not a sample: {error}") from error
     if neighbors is not None:
@@ -310,6 +338,12 @@ class SampleFiles(torch.utils.data.Dataset):
     def from_directory(cls, directory: str, neighbors: Optional[int] = None) -> SampleFiles:
         """Every ``*.npz`` of ``directory`` (sorted by name); see :func:`read_sample` for ``neighbors``."""
         return cls(sample_paths(directory), neighbors)
+
+    @classmethod
+    def from_directories(cls, directories: Sequence[str], neighbors: Optional[int] = None) -> SampleFiles:
+        """Every ``*.npz`` of each directory in turn (a mix of sources, e.g. Synth14 and recorded logs); each
+        directory must hold samples."""
+        return cls([path for directory in directories for path in sample_paths(directory)], neighbors)
 
     @property
     def names(self) -> List[str]:
@@ -353,7 +387,7 @@ class SampleSet(torch.utils.data.Dataset):
         """
         paths = sample_paths(directory)
         samples = [read_sample(path, neighbors) for path in paths]
-        arrays = {k: torch.from_numpy(np.stack([sample[k] for sample in samples])) for k in _KEY_OF}
+        arrays = {k: torch.from_numpy(np.stack([sample[k] for sample in samples])) for k in SAMPLE_KEYS}
         return cls(arrays, [os.path.splitext(os.path.basename(p))[0] for p in paths])
 
     def __len__(self) -> int:

@@ -40,7 +40,7 @@ import signal
 import threading
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any, Dict, Iterator, List, Optional, Sequence
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -52,8 +52,15 @@ from nuplan_te_planner.model import GameFormer, load_gameformer
 from nuplan_te_planner.model.checkpoint import CONSTANT_VELOCITY_PRIOR_KEY, architecture_of, read_state_dict
 from nuplan_te_planner.model.modules import MOTION_PRIORS
 from nuplan_te_planner.training.distributed import Processes
-from nuplan_te_planner.training.loss import ONE_PROCESS, CountPool, control_excess, gameformer_loss, observed_mask
-from nuplan_te_planner.training.samples import iterate_batches, sample_token_counts
+from nuplan_te_planner.training.loss import (
+    ONE_PROCESS,
+    CountPool,
+    control_excess,
+    gameformer_loss,
+    last_valid_step,
+    observed_mask,
+)
+from nuplan_te_planner.training.samples import EGO_VALID_KEY, iterate_batches, sample_token_counts
 
 logger = logging.getLogger(__name__)
 
@@ -299,6 +306,20 @@ class EpochBatches(torch.utils.data.Sampler):
         return self.stop - self.start
 
 
+#: A neighbour "moves" when its last logged future position is at least this far from its current one [m].
+MOVING_THRESHOLD_M = 2.0
+
+
+def _masked_errors(error: torch.Tensor, valid: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(..., T)`` errors and validity -> per row: the mean over valid steps, the error at the last valid step, and
+    whether the row has a valid step."""
+    weight = valid.to(error.dtype)
+    count = weight.sum(-1)
+    mean = (error * weight).sum(-1) / count.clamp(min=1.0)
+    final = error.gather(-1, last_valid_step(valid)[..., None])[..., 0]
+    return mean, final, count > 0
+
+
 def motion_metrics(
     plan: torch.Tensor,
     last_level: torch.Tensor,
@@ -306,34 +327,60 @@ def motion_metrics(
     ego_future: torch.Tensor,
     neighbor_future: torch.Tensor,
     controls: Optional[torch.Tensor] = None,
+    ego_future_valid: Optional[torch.Tensor] = None,
+    likely: Optional[torch.Tensor] = None,
+    neighbor_current: Optional[torch.Tensor] = None,
 ) -> Dict[str, float]:
-    """Planner ADE/FDE/AHE/FHE of ``plan (B, T, 3)``; predictor ADE/FDE of the neighbours' best modes; with the raw
-    ``(B, T, 2)`` plan ``controls``, ``plan_clamped``: the share of control values beyond the dynamics layer's clamp.
+    """Planner ADE/FDE/AHE/FHE of ``plan (B, T, 3)``; predictor ADE/FDE and misses of the neighbours' best modes; with
+    the raw ``(B, T, 2)`` plan ``controls``, ``plan_clamped``: the share of control values beyond the dynamics layer's
+    clamp.
+
+    :param ego_future_valid: ``(B, T)`` where the ego's future is logged (default everywhere): the plan's errors
+        are averaged over those steps, its final errors taken at the last of them.
+    :param likely: ``(B, N)`` each agent's most likely mode (the highest score): ``likely_*`` metrics of it too.
+    :param neighbor_current: ``(B, >= N - 1, 2)`` the neighbours' current positions: ``moving_*`` metrics of the
+        neighbours whose last logged future position is at least :data:`MOVING_THRESHOLD_M` from it.
 
     Sums and counts, so that batches can be pooled: the values are totals, ``*_n`` the counts.
     """
     plan, last_level = plan.float(), last_level.float()
+    if ego_future_valid is None:
+        ego_future_valid = torch.ones(ego_future.shape[:2], dtype=torch.bool, device=ego_future.device)
     plan_error = torch.linalg.norm(plan[..., :2] - ego_future[..., :2], dim=-1)  # (B, T)
     heading_error = wrap_angle(plan[..., 2] - ego_future[..., 2]).abs()
+    plan_ade, plan_fde, planned = _masked_errors(plan_error, ego_future_valid)
+    plan_ahe, plan_fhe, _ = _masked_errors(heading_error, ego_future_valid)
     b, n = best.shape
-    chosen = last_level[torch.arange(b)[:, None], torch.arange(n)[None, :], best][:, 1:, :, :2]  # (B, N-1, T, 2)
     truth = neighbor_future[:, : n - 1]
     observed = observed_mask(truth)
-    error = torch.linalg.norm(chosen - truth[..., :2], dim=-1)
-    final = observed[..., -1]
-    missed = (error[..., -1] > MISS_THRESHOLD_M) & final
+    final = observed.gather(-1, last_valid_step(observed)[..., None])[..., 0] & observed.any(-1)
+    rows, agents = torch.arange(b)[:, None], torch.arange(n)[None, :]
     out = {
-        "planner_ade": float(plan_error.mean(-1).sum()),
-        "planner_fde": float(plan_error[:, -1].sum()),
-        "planner_ahe": float(heading_error.mean(-1).sum()),
-        "planner_fhe": float(heading_error[:, -1].sum()),
-        "planner_n": float(b),
-        "predictor_ade": float((error * observed).sum()),
-        "predictor_ade_n": float(observed.sum()),
-        "predictor_fde": float((error[..., -1] * final).sum()),
-        "predictor_fde_n": float(final.sum()),
-        "predictor_miss": float(missed.sum()),  # counted over predictor_fde_n
+        "planner_ade": float((plan_ade * planned).sum()),
+        "planner_fde": float((plan_fde * planned).sum()),
+        "planner_ahe": float((plan_ahe * planned).sum()),
+        "planner_fhe": float((plan_fhe * planned).sum()),
+        "planner_n": float(planned.sum()),
     }
+    groups = {"": torch.ones_like(final)}
+    if neighbor_current is not None:
+        last_position = truth[..., :2].gather(-2, last_valid_step(observed)[..., None, None].expand(-1, -1, 1, 2))
+        travel = torch.linalg.norm(last_position[:, :, 0] - neighbor_current[:, : n - 1, :2].float(), dim=-1)
+        groups["moving_"] = travel >= MOVING_THRESHOLD_M
+    modes = {"predictor_": best} if likely is None else {"predictor_": best, "predictor_likely_": likely}
+    for prefix, mode in modes.items():
+        chosen = last_level[rows, agents, mode][:, 1:, :, :2]  # (B, N-1, T, 2)
+        error = torch.linalg.norm(chosen - truth[..., :2], dim=-1)
+        fde = error.gather(-1, last_valid_step(observed)[..., None])[..., 0]
+        for group, member in groups.items():
+            steps = observed & member[..., None]
+            ends = final & member
+            name = prefix + group
+            out[f"{name}ade"] = float((error * steps).sum())
+            out[f"{name}ade_n"] = float(steps.sum())
+            out[f"{name}fde"] = float((fde * ends).sum())
+            out[f"{name}fde_n"] = float(ends.sum())
+            out[f"{name}miss"] = float(((fde > MISS_THRESHOLD_M) & ends).sum())  # counted over *_fde_n
     if controls is not None:
         out["plan_clamped"] = float((control_excess(controls.float()) > 0).sum())
         out["plan_clamped_n"] = float(controls.numel())
@@ -345,15 +392,22 @@ def _add(totals: Dict[str, float], values: Dict[str, float]) -> None:
         totals[k] = totals.get(k, 0.0) + v
 
 
+#: The neighbour groups of :func:`motion_metrics` (best mode / most likely mode, all / moving neighbours).
+PREDICTOR_GROUPS = ("predictor_", "predictor_moving_", "predictor_likely_", "predictor_likely_moving_")
+
+
 def _pool(total: Dict[str, float]) -> Dict[str, float]:
     """Summed :func:`motion_metrics` (and ``loss`` / ``loss_n``) -> the means."""
     out = {"loss": total["loss"] / max(total["loss_n"], 1.0)} if "loss" in total else {}
     for name in ("planner_ade", "planner_fde", "planner_ahe", "planner_fhe"):
         out[name] = total[name] / max(total["planner_n"], 1.0)
-    out["predictor_ade"] = total["predictor_ade"] / max(total["predictor_ade_n"], 1.0)
-    out["predictor_fde"] = total["predictor_fde"] / max(total["predictor_fde_n"], 1.0)
-    if "predictor_miss" in total:
-        out["predictor_miss_rate"] = total["predictor_miss"] / max(total["predictor_fde_n"], 1.0)
+    for name in PREDICTOR_GROUPS:
+        if f"{name}ade_n" not in total:
+            continue
+        out[f"{name}ade"] = total[f"{name}ade"] / max(total[f"{name}ade_n"], 1.0)
+        out[f"{name}fde"] = total[f"{name}fde"] / max(total[f"{name}fde_n"], 1.0)
+        if f"{name}miss" in total:
+            out[f"{name}miss_rate"] = total[f"{name}miss"] / max(total[f"{name}fde_n"], 1.0)
     if "plan_clamped" in total:
         out["plan_clamped"] = total["plan_clamped"] / max(total["plan_clamped_n"], 1.0)
     if "agent_decodes" in total:  # evaluation: agent-decodes per scene, all game levels (the gate's work)
@@ -382,11 +436,12 @@ def _step(
         mask_unobserved,
         control_bound_weight,
         pool,
+        batch.get(EGO_VALID_KEY),
     )
     return terms, plan, outputs[f"level_{levels}_interactions"], best, outputs
 
 
-def _batch_metrics(batch, plan, last, best, outputs) -> Dict[str, float]:
+def _batch_metrics(batch, plan, last, best, outputs, likely: Optional[torch.Tensor] = None) -> Dict[str, float]:
     return motion_metrics(
         plan.detach(),
         last.detach(),
@@ -394,6 +449,9 @@ def _batch_metrics(batch, plan, last, best, outputs) -> Dict[str, float]:
         batch["ego_agent_future"],
         batch["neighbor_agents_future"],
         outputs["plan_controls"].detach(),
+        ego_future_valid=batch.get(EGO_VALID_KEY),
+        likely=likely,
+        neighbor_current=batch["neighbor_agents_past"][:, :, -1, :2],
     )
 
 
@@ -417,7 +475,8 @@ def evaluate(
             terms, plan, last, best, outputs = _step(
                 model, model.decoder.levels, batch, mask_unobserved, control_bound_weight
             )
-            metrics = _batch_metrics(batch, plan, last, best, outputs)
+            likely = outputs[f"level_{model.decoder.levels}_scores"].argmax(-1)
+            metrics = _batch_metrics(batch, plan, last, best, outputs, likely)
             metrics["agent_decodes"] = float(outputs["agent_decodes"].sum())
             n = len(batch["ego_agent_future"])
             metrics.update(loss=float(terms.total) * n, loss_n=float(n))
@@ -439,7 +498,17 @@ def constant_velocity_metrics(samples: torch.utils.data.Dataset, batch_size: int
         agents = torch.zeros(len(ego), 1 + n, 1, 80, 2)
         agents[:, 1:, 0] = neighbors[:, :n, None, :2] + neighbors[:, :n, None, 3:5] * t[:, None]
         best = torch.zeros(len(ego), 1 + n, dtype=torch.long)
-        _add(totals, motion_metrics(plan, agents, best, batch["ego_agent_future"], batch["neighbor_agents_future"]))
+        metrics = motion_metrics(
+            plan,
+            agents,
+            best,
+            batch["ego_agent_future"],
+            batch["neighbor_agents_future"],
+            ego_future_valid=batch.get(EGO_VALID_KEY),
+            likely=best,
+            neighbor_current=neighbors[:, :, :2],
+        )
+        _add(totals, metrics)
     return _pool(totals)
 
 
@@ -550,6 +619,359 @@ def _check_resumable(saved: Dict[str, Any], config: TrainConfig, digest: str, pa
         raise ValueError(f"{path}: the training set is not the one the run was started with")
 
 
+class Trainer:
+    """One training run, as its steps: :meth:`set_up` (a fresh model, a fine-tuned one or a resumed run), then
+    :meth:`run_epochs`, which takes an epoch at a time (:meth:`train_epoch`: :meth:`train_step` per batch, a
+    :meth:`record_curve` every ``validate_every_steps``, :meth:`save_state` every ``checkpoint_every_steps`` and at a
+    stop) and closes each (:meth:`end_epoch`: its pooled metrics, :meth:`validate`, its state dicts and log row).
+
+    :func:`train` builds one inside the processes' setup and the stop signal; use that.
+    """
+
+    def __init__(
+        self,
+        train_set: torch.utils.data.Dataset,
+        valid_set: Optional[torch.utils.data.Dataset],
+        out_dir: str,
+        config: TrainConfig,
+        processes: Processes,
+        progress: bool,
+        started: float,
+    ) -> None:
+        self.train_set, self.valid_set, self.out_dir, self.config = train_set, valid_set, out_dir, config
+        self.processes, self.started = processes, started
+        self.device = processes.device(config.device)
+        self.main_process = processes.is_main
+        self.progress = progress and self.main_process
+        self.state_path = os.path.join(out_dir, STATE_FILE)
+        self.digest = _dataset_digest(train_set)
+        self.run = _Progress()  # where the run stands (saved in the training state)
+        self.logs: List[EpochLog] = []
+        self.steps_this_call = 0
+
+    # ---------------------------------------------------------------------------------------------- set up / resume
+    def set_up(self, init_checkpoint: Optional[str], resume: bool) -> None:
+        """The model, the optimizer and the run's files; a resumed run's state (:meth:`_resume`)."""
+        config, processes = self.config, self.processes
+        if len(self.train_set) < processes.world_size:
+            raise ValueError(
+                f"{len(self.train_set)} training samples cannot be shared by {processes.world_size} processes"
+            )
+        if config.batch_size % processes.world_size:
+            raise ValueError(
+                f"batch_size {config.batch_size} is not a multiple of the {processes.world_size} processes"
+            )
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        os.makedirs(self.out_dir, exist_ok=True)
+        torch.manual_seed(config.seed)
+        model = self._initial_model(init_checkpoint, resume)
+        if processes.distributed:  # the same initial weights everywhere, then each process its own dropout stream
+            torch.manual_seed(config.seed * 1000 + processes.rank + 1)
+        if config.dropout is not None:
+            set_dropout(model, config.dropout)
+        model.trim_padding = config.trim_padding
+        model.set_gate(None)
+        model.train()
+        self.raw_model = model
+        self.optimizer = torch.optim.AdamW(
+            parameter_groups(model, config.head_lr_scale), lr=config.learning_rate, weight_decay=config.weight_decay
+        )
+        self.dtype = autocast_dtype(config.precision, self.device)
+        self.scaler = _grad_scaler(self.device, self.dtype == torch.float16)
+        if resume:
+            self._resume()
+        elif self.main_process:
+            self._start_files()
+        self.model = model
+        if processes.distributed:
+            self.model = nn.parallel.DistributedDataParallel(
+                model,
+                device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=True,  # a batch without neighbours leaves the agent LSTM unused
+                broadcast_buffers=False,  # the model's buffers are constants
+            )
+        self.pool = CountPool(processes.sum, processes.world_size) if processes.distributed else ONE_PROCESS
+        self.steps_per_epoch = math.ceil(len(self.train_set) / config.batch_size)
+        if config.max_steps_per_epoch is not None:
+            self.steps_per_epoch = min(self.steps_per_epoch, config.max_steps_per_epoch)
+        self.sample_sizes = (
+            _sample_sizes(self.train_set, self.digest, self.out_dir, config.workers, write=self.main_process)
+            if config.bucket_batches > 1
+            else None
+        )
+
+    def _initial_model(self, init_checkpoint: Optional[str], resume: bool) -> GameFormer:
+        """The checkpoint to fine-tune (in the run's motion prior), else fresh weights from the seed."""
+        config = self.config
+        if init_checkpoint and not resume:
+            model = load_gameformer(init_checkpoint, device=self.device)
+            if config.motion_prior != model.motion_prior:  # resolved by train(): never None here
+                logger.warning(
+                    "fine-tuning %s (motion prior %r) with motion prior %r: every mode starts at that path",
+                    init_checkpoint,
+                    model.motion_prior,
+                    config.motion_prior,
+                )
+                model = with_motion_prior(model, config.motion_prior)
+            if config.zero_init_plan_output:
+                logger.warning(
+                    "zero_init_plan_output is for fresh models: ignored when fine-tuning %s", init_checkpoint
+                )
+            return model
+        model = GameFormer(
+            config.encoder_layers, config.decoder_levels, neighbors=config.neighbors, motion_prior=config.motion_prior
+        ).to(self.device)
+        if not resume:
+            if config.zero_init_plan_output:
+                zero_plan_output(model)
+            if model.motion_prior != "none":
+                zero_trajectory_means(model)
+        return model
+
+    def _resume(self) -> None:
+        """Weights, optimizer, scaler, position, this process's RNG streams and running sums from the saved state."""
+        if not os.path.isfile(self.state_path):
+            raise FileNotFoundError(f"no training state to resume in {self.out_dir!r} (expected {STATE_FILE})")
+        saved = torch.load(self.state_path, map_location=self.device, weights_only=False)
+        _check_resumable(saved, self.config, self.digest, self.state_path)
+        self.raw_model.load_state_dict(saved["model"])
+        scales = [group["lr_scale"] for group in self.optimizer.param_groups]
+        self.optimizer.load_state_dict(saved["optimizer"])
+        for group, scale in zip(self.optimizer.param_groups, scales):  # the groups' factors come from the config
+            group["lr_scale"] = scale
+        self.scaler.load_state_dict(saved["scaler"])
+        self.run = _Progress(**saved["progress"])
+        world = self.processes.world_size
+        if self.processes.rank < len(saved["processes"]) and len(saved["processes"]) == world:
+            own = saved["processes"][self.processes.rank]
+            _set_rng_state(own["rng"], self.device)
+            self.run.totals = own["totals"]
+        else:
+            logger.warning(
+                "resumed with %d processes, saved with %d: RNG streams start anew", world, len(saved["processes"])
+            )
+            self.run.totals = {}
+        self.logs = [EpochLog(**log) for log in saved["logs"]]
+        run = self.run
+        if self.progress:
+            print(
+                f"resumed {self.out_dir} at epoch {run.epoch} step {run.step_in_epoch} ({run.step} steps)", flush=True
+            )
+        if self.main_process:  # rows a hard stop wrote after the saved state would come again
+            _keep_rows(os.path.join(self.out_dir, "curve.csv"), lambda row: int(row["step"]) <= run.step)
+            _keep_rows(os.path.join(self.out_dir, "train_log.csv"), lambda row: int(row["epoch"]) < run.epoch)
+
+    def _start_files(self) -> None:
+        """A new run: the logs of an earlier run in the directory removed, the settings written."""
+        for name in ("curve.csv", "train_log.csv"):
+            if os.path.isfile(os.path.join(self.out_dir, name)):
+                os.remove(os.path.join(self.out_dir, name))
+        with open(os.path.join(self.out_dir, "train_config.txt"), "w") as f:
+            f.write(
+                f"{asdict(self.config)}\ntrain samples {len(self.train_set)}, "
+                f"valid samples {len(self.valid_set or [])}\nprocesses {self.processes.world_size}\n"
+            )
+
+    # ------------------------------------------------------------------------------------------------------ the run
+    def run_epochs(self, should_stop) -> TrainResult:
+        """Epochs up to the last; ``should_stop()`` is asked after every step (True: state saved, result returned
+        with ``finished`` False)."""
+        while self.run.epoch <= self.config.epochs:
+            if not self.train_epoch(should_stop):
+                return TrainResult(self.logs, False, self.run.step, self.run.samples)
+            self.end_epoch()
+        return TrainResult(self.logs, True, self.run.step, self.run.samples)
+
+    def epoch_batches(self) -> EpochBatches:
+        """This process's batches of the epoch in progress, from the step it stands at."""
+        config, run = self.config, self.run
+        order = epoch_order(
+            len(self.train_set), config.seed, run.epoch, self.sample_sizes, config.batch_size, config.bucket_batches
+        )
+        return EpochBatches(
+            order,
+            config.batch_size,
+            self.steps_per_epoch,
+            run.step_in_epoch,
+            self.processes.rank,
+            self.processes.world_size,
+        )
+
+    def train_epoch(self, should_stop) -> bool:
+        """The rest of the epoch in progress, a :meth:`train_step` per batch; False when stopped on the way."""
+        config, run = self.config, self.run
+        epoch_start = time.perf_counter() - run.epoch_seconds
+        sampler = self.epoch_batches()
+        loader = torch.utils.data.DataLoader(
+            self.train_set,
+            batch_sampler=sampler,
+            num_workers=config.workers,
+            pin_memory=self.device.type == "cuda",
+            generator=torch.Generator().manual_seed(config.seed),  # leaves the global RNG (dropout) alone
+        )
+        recent: List[float] = []
+        piece_start = time.perf_counter()
+        for batch in loader:
+            recent.append(self.train_step(batch, sampler))
+            if self.progress and run.step_in_epoch % 20 == 0:
+                rate = len(recent) * config.batch_size / max(time.perf_counter() - piece_start, 1e-9)
+                print(
+                    f"epoch {run.epoch} step {run.step_in_epoch}/{sampler.stop} loss "
+                    f"{sum(recent[-20:]) / len(recent[-20:]):.4f} ({rate:.1f} samples/s)",
+                    flush=True,
+                )
+            if (
+                config.validate_every_steps
+                and self.valid_set is not None
+                and run.step % config.validate_every_steps == 0
+            ):
+                self.record_curve()
+            self.steps_this_call += 1
+            stop = should_stop()
+            if self.processes.distributed:  # every process stops at the same step
+                stop = self.processes.any(stop, self.device)
+            if stop or (config.checkpoint_every_steps and run.step % config.checkpoint_every_steps == 0):
+                run.epoch_seconds = time.perf_counter() - epoch_start
+                self.save_state()
+            if stop:
+                if self.progress:
+                    print(
+                        f"stopped after {self.steps_this_call} steps at epoch {run.epoch} step {run.step_in_epoch} "
+                        f"({run.step} steps); continue with --resume {self.out_dir}",
+                        flush=True,
+                    )
+                return False
+        run.epoch_seconds = time.perf_counter() - epoch_start
+        return True
+
+    def train_step(self, batch: Dict[str, torch.Tensor], sampler: EpochBatches) -> float:
+        """One optimizer step on this process's share of the global batch; returns its loss."""
+        config, run = self.config, self.run
+        step = run.step_in_epoch
+        global_size = len(sampler.global_batch(step))
+        batch = _to_device(batch, self.device)
+        autocast = torch.autocast(self.device.type, dtype=self.dtype) if self.dtype else contextlib.nullcontext()
+        with autocast:
+            terms, plan, last, best, outputs = _step(
+                self.model,
+                self.raw_model.decoder.levels,
+                batch,
+                config.mask_unobserved,
+                config.control_bound_weight,
+                self.pool,
+            )
+        if not torch.isfinite(terms.total) and self.dtype != torch.float16:  # fp16: the scaler skips such steps
+            names = getattr(self.train_set, "names", None)
+            index = sampler.global_batch(step).tolist()
+            raise ValueError(
+                f"non-finite loss at epoch {run.epoch} step {step} "
+                f"(samples {[names[i] for i in index] if names is not None else index})"
+            )
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate_at(config, run.epoch, run.step) * group["lr_scale"]
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(terms.total).backward()
+        self.scaler.unscale_(self.optimizer)
+        nn.utils.clip_grad_norm_(self.model.parameters(), config.grad_clip_norm)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        with torch.no_grad():
+            metrics = _batch_metrics(batch, plan, last, best, outputs)
+        # the process's loss is its share of the global mean times the processes (CountPool): weight it so that the
+        # sums over processes give the global batch's loss
+        share = global_size / self.processes.world_size
+        loss = float(terms.total.detach())
+        metrics.update(loss=loss * share, loss_n=share)
+        _add(run.totals, metrics)
+        run.step_in_epoch += 1
+        run.step += 1
+        run.samples += global_size
+        return loss
+
+    def end_epoch(self) -> None:
+        """The finished epoch's pooled training metrics, its validation, ``epoch_<k>.pth`` / ``best.pth`` and its
+        ``train_log.csv`` row; then the next epoch's start, saved."""
+        run, processes = self.run, self.processes
+        names = sorted(run.totals)
+        pooled = processes.sum(torch.tensor([run.totals[k] for k in names], dtype=torch.float64, device=self.device))
+        log = EpochLog(
+            run.epoch,
+            self.optimizer.param_groups[0]["lr"],
+            0.0,
+            train=_pool(dict(zip(names, pooled.tolist()))),
+            step=run.step,
+            samples=run.samples,
+        )
+        epoch_start = time.perf_counter() - run.epoch_seconds
+        if self.main_process and self.valid_set is not None and len(self.valid_set):
+            log.valid = self.validate()
+        log.seconds = time.perf_counter() - epoch_start
+        self.logs.append(log)
+        if self.main_process:
+            weights = {k: v.detach().cpu() for k, v in self.raw_model.state_dict().items()}
+            torch.save(weights, os.path.join(self.out_dir, f"epoch_{run.epoch}.pth"))
+            ade = (log.valid or log.train)["planner_ade"]
+            if ade < run.best_ade:
+                run.best_ade = ade
+                torch.save(weights, os.path.join(self.out_dir, "best.pth"))
+            _append_csv(os.path.join(self.out_dir, "train_log.csv"), log.row())
+            if self.progress:
+                print(f"epoch {run.epoch}: {log.row()}", flush=True)
+        self.run = replace(run, epoch=run.epoch + 1, step_in_epoch=0, epoch_seconds=0.0, totals={})
+        self.save_state()
+
+    # ------------------------------------------------------------------------------------ validation and checkpoints
+    def validate(self) -> Dict[str, float]:
+        """:func:`evaluate` of the model on the validation set (this process)."""
+        config = self.config
+        return evaluate(
+            self.raw_model,
+            self.valid_set,
+            config.batch_size,
+            config.mask_unobserved,
+            config.control_bound_weight,
+            config.workers,
+        )
+
+    def record_curve(self) -> None:
+        """A ``curve.csv`` row (step, samples, epoch, rate, the validation metrics), on the main process."""
+        run = self.run
+        if self.main_process:
+            row = {
+                "step": run.step,
+                "samples": run.samples,
+                "epoch": run.epoch,
+                "lr": self.optimizer.param_groups[0]["lr"],
+                "seconds": round(time.perf_counter() - self.started, 1),
+            }
+            row.update({f"valid_{k}": v for k, v in self.validate().items()})
+            _append_csv(os.path.join(self.out_dir, "curve.csv"), row)
+            if self.progress:
+                print(f"step {run.step}: {row}", flush=True)
+        self.processes.barrier()
+
+    def save_state(self) -> None:
+        """``train_state.pt``: everything :meth:`_resume` needs to go on to the weights of a run that never stopped."""
+        shares = self.processes.gather({"rng": _rng_state(self.device), "totals": dict(self.run.totals)})
+        if self.main_process:
+            _save_atomic(
+                {
+                    "format": _STATE_FORMAT,
+                    "config": asdict(self.config),
+                    "train_digest": self.digest,
+                    "model": self.raw_model.state_dict(),
+                    "optimizer": self.optimizer.state_dict(),
+                    "scaler": self.scaler.state_dict(),
+                    "progress": {**asdict(self.run), "totals": {}},
+                    "processes": shares,
+                    "logs": [asdict(log) for log in self.logs],
+                },
+                self.state_path,
+            )
+        self.processes.barrier()
+
+
 def train(
     train_set: torch.utils.data.Dataset,
     valid_set: Optional[torch.utils.data.Dataset],
@@ -561,7 +983,7 @@ def train(
     max_minutes: Optional[float] = None,
     stop_after_steps: Optional[int] = None,
 ) -> TrainResult:
-    """Train and write checkpoints, the training state and the logs under ``out_dir``.
+    """Train and write checkpoints, the training state and the logs under ``out_dir`` (a :class:`Trainer`).
 
     :param train_set: any dataset of sample dicts (:class:`SampleFiles` streams files, :class:`SampleSet` holds
         them in memory).
@@ -580,292 +1002,21 @@ def train(
         inherited = architecture_of(read_state_dict(init_checkpoint))["motion_prior"] if init_checkpoint else "none"
         config = replace(config, motion_prior=inherited)
     started = time.perf_counter()
+    budget_s = None if max_minutes is None else 60.0 * max_minutes
     processes = Processes.from_environment(config.device)
     try:
         with _StopSignal() as stop_signal:
-            device = processes.device(config.device)
-            if len(train_set) < processes.world_size:
-                raise ValueError(
-                    f"{len(train_set)} training samples cannot be shared by {processes.world_size} processes"
-                )
-            if config.batch_size % processes.world_size:
-                raise ValueError(
-                    f"batch_size {config.batch_size} is not a multiple of the {processes.world_size} processes"
-                )
-            if config.threads:
-                torch.set_num_threads(config.threads)
-            main_process = processes.is_main
-            progress = progress and main_process
-            os.makedirs(out_dir, exist_ok=True)
-            state_path = os.path.join(out_dir, STATE_FILE)
-            digest = _dataset_digest(train_set)
+            trainer = Trainer(train_set, valid_set, out_dir, config, processes, progress, started)
+            trainer.set_up(init_checkpoint, resume)
 
-            torch.manual_seed(config.seed)
-            if init_checkpoint and not resume:
-                model = load_gameformer(init_checkpoint, device=device)
-                if config.motion_prior != model.motion_prior:  # resolved above: never None here
-                    logger.warning(
-                        "fine-tuning %s (motion prior %r) with motion prior %r: every mode starts at that path",
-                        init_checkpoint,
-                        model.motion_prior,
-                        config.motion_prior,
-                    )
-                    model = with_motion_prior(model, config.motion_prior)
-                if config.zero_init_plan_output:
-                    logger.warning(
-                        "zero_init_plan_output is for fresh models: ignored when fine-tuning %s", init_checkpoint
-                    )
-            else:
-                model = GameFormer(
-                    config.encoder_layers,
-                    config.decoder_levels,
-                    neighbors=config.neighbors,
-                    motion_prior=config.motion_prior,
-                ).to(device)
-                if not resume:
-                    if config.zero_init_plan_output:
-                        zero_plan_output(model)
-                    if model.motion_prior != "none":
-                        zero_trajectory_means(model)
-            if processes.distributed:  # the same initial weights everywhere, then each process its own dropout stream
-                torch.manual_seed(config.seed * 1000 + processes.rank + 1)
-            if config.dropout is not None:
-                set_dropout(model, config.dropout)
-            model.trim_padding = config.trim_padding
-            model.set_gate(None)
-            model.train()
-            optimizer = torch.optim.AdamW(
-                parameter_groups(model, config.head_lr_scale), lr=config.learning_rate, weight_decay=config.weight_decay
-            )
-            dtype = autocast_dtype(config.precision, device)
-            scaler = _grad_scaler(device, dtype == torch.float16)
-            run = _Progress()
-            logs: List[EpochLog] = []
-
-            if resume:
-                if not os.path.isfile(state_path):
-                    raise FileNotFoundError(f"no training state to resume in {out_dir!r} (expected {STATE_FILE})")
-                saved = torch.load(state_path, map_location=device, weights_only=False)
-                _check_resumable(saved, config, digest, state_path)
-                model.load_state_dict(saved["model"])
-                scales = [group["lr_scale"] for group in optimizer.param_groups]
-                optimizer.load_state_dict(saved["optimizer"])
-                for group, scale in zip(optimizer.param_groups, scales):  # the groups' factors come from the config
-                    group["lr_scale"] = scale
-                scaler.load_state_dict(saved["scaler"])
-                run = _Progress(**saved["progress"])
-                if processes.rank < len(saved["processes"]) and len(saved["processes"]) == processes.world_size:
-                    own = saved["processes"][processes.rank]
-                    _set_rng_state(own["rng"], device)
-                    run.totals = own["totals"]
-                else:
-                    logger.warning(
-                        "resumed with %d processes, saved with %d: RNG streams start anew",
-                        processes.world_size,
-                        len(saved["processes"]),
-                    )
-                    run.totals = {}
-                logs = [EpochLog(**log) for log in saved["logs"]]
-                if progress:
-                    print(
-                        f"resumed {out_dir} at epoch {run.epoch} step {run.step_in_epoch} ({run.step} steps)",
-                        flush=True,
-                    )
-                if main_process:  # rows a hard stop wrote after the saved state would come again
-                    _keep_rows(os.path.join(out_dir, "curve.csv"), lambda row: int(row["step"]) <= run.step)
-                    _keep_rows(os.path.join(out_dir, "train_log.csv"), lambda row: int(row["epoch"]) < run.epoch)
-            elif main_process:
-                for name in ("curve.csv", "train_log.csv"):
-                    if os.path.isfile(os.path.join(out_dir, name)):
-                        os.remove(os.path.join(out_dir, name))
-                with open(os.path.join(out_dir, "train_config.txt"), "w") as f:
-                    f.write(
-                        f"{asdict(config)}\ntrain samples {len(train_set)}, valid samples {len(valid_set or [])}\n"
-                        f"processes {processes.world_size}\n"
-                    )
-
-            raw_model = model
-            if processes.distributed:
-                model = nn.parallel.DistributedDataParallel(
-                    model,
-                    device_ids=[device.index] if device.type == "cuda" else None,
-                    find_unused_parameters=True,  # a batch without neighbours leaves the agent LSTM unused
-                    broadcast_buffers=False,  # the model's buffers are constants
-                )
-            pool = CountPool(processes.sum, processes.world_size) if processes.distributed else ONE_PROCESS
-            steps = math.ceil(len(train_set) / config.batch_size)
-            if config.max_steps_per_epoch is not None:
-                steps = min(steps, config.max_steps_per_epoch)
-            levels = raw_model.decoder.levels
-
-            def save_state() -> None:
-                shares = processes.gather({"rng": _rng_state(device), "totals": dict(run.totals)})
-                if main_process:
-                    _save_atomic(
-                        {
-                            "format": _STATE_FORMAT,
-                            "config": asdict(config),
-                            "train_digest": digest,
-                            "model": raw_model.state_dict(),
-                            "optimizer": optimizer.state_dict(),
-                            "scaler": scaler.state_dict(),
-                            "progress": {**asdict(run), "totals": {}},
-                            "processes": shares,
-                            "logs": [asdict(log) for log in logs],
-                        },
-                        state_path,
-                    )
-                processes.barrier()
-
-            def validation_metrics() -> Dict[str, float]:
-                return evaluate(
-                    raw_model,
-                    valid_set,
-                    config.batch_size,
-                    config.mask_unobserved,
-                    config.control_bound_weight,
-                    config.workers,
+            def should_stop() -> bool:
+                return (
+                    (stop_after_steps is not None and trainer.steps_this_call >= stop_after_steps)
+                    or (budget_s is not None and time.perf_counter() - started >= budget_s)
+                    or stop_signal.received
                 )
 
-            def validate_curve() -> None:
-                if main_process:
-                    metrics = validation_metrics()
-                    row = {
-                        "step": run.step,
-                        "samples": run.samples,
-                        "epoch": run.epoch,
-                        "lr": optimizer.param_groups[0]["lr"],
-                        "seconds": round(time.perf_counter() - started, 1),
-                    }
-                    row.update({f"valid_{k}": v for k, v in metrics.items()})
-                    _append_csv(os.path.join(out_dir, "curve.csv"), row)
-                    if progress:
-                        print(f"step {run.step}: {row}", flush=True)
-                processes.barrier()
-
-            budget_s = None if max_minutes is None else 60.0 * max_minutes
-            sample_sizes = (
-                _sample_sizes(train_set, digest, out_dir, config.workers, write=main_process)
-                if config.bucket_batches > 1
-                else None
-            )
-            steps_this_call = 0
-            while run.epoch <= config.epochs:
-                epoch_start = time.perf_counter() - run.epoch_seconds
-                sampler = EpochBatches(
-                    epoch_order(
-                        len(train_set), config.seed, run.epoch, sample_sizes, config.batch_size, config.bucket_batches
-                    ),
-                    config.batch_size,
-                    steps,
-                    run.step_in_epoch,
-                    processes.rank,
-                    processes.world_size,
-                )
-                loader = torch.utils.data.DataLoader(
-                    train_set,
-                    batch_sampler=sampler,
-                    num_workers=config.workers,
-                    pin_memory=device.type == "cuda",
-                    generator=torch.Generator().manual_seed(config.seed),  # leaves the global RNG (dropout) alone
-                )
-                recent: List[float] = []
-                piece_start = time.perf_counter()
-                for batch in loader:
-                    step = run.step_in_epoch
-                    global_size = len(sampler.global_batch(step))
-                    batch = _to_device(batch, device)
-                    autocast = torch.autocast(device.type, dtype=dtype) if dtype else contextlib.nullcontext()
-                    with autocast:
-                        terms, plan, last, best, outputs = _step(
-                            model, levels, batch, config.mask_unobserved, config.control_bound_weight, pool
-                        )
-                    if not torch.isfinite(terms.total) and dtype != torch.float16:  # fp16: the scaler skips such steps
-                        names = getattr(train_set, "names", None)
-                        index = sampler.global_batch(step).tolist()
-                        raise ValueError(
-                            f"non-finite loss at epoch {run.epoch} step {step} "
-                            f"(samples {[names[i] for i in index] if names is not None else index})"
-                        )
-                    for group in optimizer.param_groups:
-                        group["lr"] = learning_rate_at(config, run.epoch, run.step) * group["lr_scale"]
-                    optimizer.zero_grad(set_to_none=True)
-                    scaler.scale(terms.total).backward()
-                    scaler.unscale_(optimizer)
-                    nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
-                    scaler.step(optimizer)
-                    scaler.update()
-                    with torch.no_grad():
-                        metrics = _batch_metrics(batch, plan, last, best, outputs)
-                    # the process's loss is its share of the global mean times the processes (CountPool): weight it so
-                    # that the sums over processes give the global batch's loss
-                    share = global_size / processes.world_size
-                    metrics.update(loss=float(terms.total.detach()) * share, loss_n=share)
-                    _add(run.totals, metrics)
-                    recent.append(float(terms.total.detach()))
-                    run.step_in_epoch += 1
-                    run.step += 1
-                    run.samples += global_size
-                    if progress and run.step_in_epoch % 20 == 0:
-                        rate = len(recent) * config.batch_size / max(time.perf_counter() - piece_start, 1e-9)
-                        print(
-                            f"epoch {run.epoch} step {run.step_in_epoch}/{sampler.stop} loss "
-                            f"{sum(recent[-20:]) / len(recent[-20:]):.4f} ({rate:.1f} samples/s)",
-                            flush=True,
-                        )
-                    if (
-                        config.validate_every_steps
-                        and valid_set is not None
-                        and run.step % config.validate_every_steps == 0
-                    ):
-                        validate_curve()
-                    steps_this_call += 1
-                    out_of_time = (
-                        (stop_after_steps is not None and steps_this_call >= stop_after_steps)
-                        or (budget_s is not None and time.perf_counter() - started >= budget_s)
-                        or stop_signal.received
-                    )
-                    if processes.distributed:  # every process stops at the same step
-                        out_of_time = processes.any(out_of_time, device)
-                    if out_of_time or (config.checkpoint_every_steps and run.step % config.checkpoint_every_steps == 0):
-                        run.epoch_seconds = time.perf_counter() - epoch_start
-                        save_state()
-                    if out_of_time:
-                        if progress:
-                            print(
-                                f"stopped after {steps_this_call} steps at epoch {run.epoch} step {run.step_in_epoch} "
-                                f"({run.step} steps); continue with --resume {out_dir}",
-                                flush=True,
-                            )
-                        return TrainResult(logs, False, run.step, run.samples)
-                # end of the epoch: pooled metrics, validation, the epoch's files
-                names = sorted(run.totals)
-                pooled = processes.sum(torch.tensor([run.totals[k] for k in names], dtype=torch.float64, device=device))
-                log = EpochLog(
-                    run.epoch,
-                    optimizer.param_groups[0]["lr"],
-                    0.0,
-                    train=_pool(dict(zip(names, pooled.tolist()))),
-                    step=run.step,
-                    samples=run.samples,
-                )
-                if main_process and valid_set is not None and len(valid_set):
-                    log.valid = validation_metrics()
-                log.seconds = time.perf_counter() - epoch_start
-                logs.append(log)
-                if main_process:
-                    weights = {k: v.detach().cpu() for k, v in raw_model.state_dict().items()}
-                    torch.save(weights, os.path.join(out_dir, f"epoch_{run.epoch}.pth"))
-                    ade = (log.valid or log.train)["planner_ade"]
-                    if ade < run.best_ade:
-                        run.best_ade = ade
-                        torch.save(weights, os.path.join(out_dir, "best.pth"))
-                    _append_csv(os.path.join(out_dir, "train_log.csv"), log.row())
-                    if progress:
-                        print(f"epoch {run.epoch}: {log.row()}", flush=True)
-                run = replace(run, epoch=run.epoch + 1, step_in_epoch=0, epoch_seconds=0.0, totals={})
-                save_state()
-            return TrainResult(logs, True, run.step, run.samples)
+            return trainer.run_epochs(should_stop)
     finally:
         processes.close()
 

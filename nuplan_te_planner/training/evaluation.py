@@ -1,0 +1,94 @@
+"""Held-out tables of a checkpoint against constant velocity, per source (``te-planner evaluate``).
+
+A sample's source: the ``source`` column of the real-log exporter's manifest (``samples.csv`` beside the split
+folders: ``ngsim``, ``nuscenes``, ``waymo``, ...), ``synth14`` for a file named after a Synth14 scenario type, else
+``other`` (nuPlan samples). Every table gives the model (gate off unless thresholds are given) and the constant-velocity
+baseline (:func:`~.trainer.constant_velocity_metrics`) on the same frames, and their ratio.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from typing import Dict, List, Optional, Sequence
+
+from nuplan_te_planner.model import GameFormer
+from nuplan_te_planner.training.reallog_samples import MANIFEST
+from nuplan_te_planner.training.samples import SampleFiles, scenario_type_of
+from nuplan_te_planner.training.trainer import constant_velocity_metrics, evaluate
+
+#: (metric key, column title): the plan head, the neighbours' best of 6 and most likely mode, all and moving ones.
+COLUMNS = (
+    ("planner_ade", "plan ADE"),
+    ("planner_fde", "plan FDE"),
+    ("predictor_ade", "best-of-6 ADE"),
+    ("predictor_fde", "best-of-6 FDE"),
+    ("predictor_miss_rate", "miss rate"),
+    ("predictor_likely_ade", "most likely ADE"),
+    ("predictor_likely_fde", "most likely FDE"),
+    ("predictor_moving_ade", "moving best-of-6 ADE"),
+    ("predictor_likely_moving_ade", "moving most likely ADE"),
+)
+
+
+def _manifest_sources(directory: str) -> Dict[str, str]:
+    for candidate in (os.path.join(directory, MANIFEST), os.path.join(os.path.dirname(directory), MANIFEST)):
+        if os.path.isfile(candidate):
+            with open(candidate, newline="") as f:
+                return {row["sample"]: row["source"] for row in csv.DictReader(f)}
+    return {}
+
+
+def samples_by_source(samples: SampleFiles) -> Dict[str, SampleFiles]:
+    """``samples`` split by source (see the module's docstring), sorted by name."""
+    manifests: Dict[str, Dict[str, str]] = {}
+    groups: Dict[str, List[str]] = {}
+    for path in map(str, samples.paths):
+        directory = os.path.dirname(os.path.abspath(path))
+        if directory not in manifests:
+            manifests[directory] = _manifest_sources(directory)
+        name = os.path.splitext(os.path.basename(path))[0]
+        source = manifests[directory].get(name) or ("synth14" if scenario_type_of(path) else "other")
+        groups.setdefault(source, []).append(path)
+    return {source: SampleFiles(groups[source], samples.neighbors) for source in sorted(groups)}
+
+
+def evaluation_rows(
+    model: GameFormer, samples: SampleFiles, thresholds: Optional[Sequence[float]] = None, batch_size: int = 32
+) -> List[dict]:
+    """Per source and for all: ``{"source", "frames", "model": metrics, "cv": metrics}``."""
+    model.set_thresholds(thresholds)
+    groups = samples_by_source(samples)
+    if len(groups) > 1:
+        groups["all"] = samples
+    return [
+        {
+            "source": source,
+            "frames": len(group),
+            "model": evaluate(model, group, batch_size),
+            "cv": constant_velocity_metrics(group),
+        }
+        for source, group in groups.items()
+    ]
+
+
+def format_rows(rows: Sequence[dict]) -> str:
+    """A Markdown table: per source the model's value, constant velocity's, and the ratio (model / CV)."""
+    lines = [
+        "| source | frames | "
+        + " | ".join(title + " m (CV, ratio)" for _, title in COLUMNS if "miss" not in title)
+        + " | miss rate (CV) | agent-decodes |",
+        "| --- | ---: |" + " ---: |" * (len(COLUMNS) + 1),
+    ]
+    for row in rows:
+        cells = []
+        for key, title in COLUMNS:
+            model, cv = row["model"].get(key, float("nan")), row["cv"].get(key, float("nan"))
+            if "miss" in title:
+                continue
+            cells.append(f"{model:.3f} ({cv:.3f}, {model / cv if cv else float('nan'):.2f}x)")
+        nan = float("nan")
+        miss = f"{row['model'].get('predictor_miss_rate', nan):.3f} ({row['cv'].get('predictor_miss_rate', nan):.3f})"
+        decodes = f"{row['model'].get('agent_decodes', float('nan')):.2f}"
+        lines.append(f"| {row['source']} | {row['frames']} | " + " | ".join(cells) + f" | {miss} | {decodes} |")
+    return "\n".join(lines)
