@@ -35,7 +35,10 @@ CHECKPOINT_HELP = (
 
 
 DEVICE_HELP = "the model's torch device: cpu, cuda, cuda:N (the scorer runs on the CPU)"
-THRESHOLDS_HELP = "TE gate: T0,T1 (e.g. the paper's 30,28), 'synth14' (calibrated for the shipped checkpoint) or none"
+THRESHOLDS_HELP = (
+    "TE gate: T0,T1 (e.g. the paper's 30,28), 'synth14' (calibrated for the shipped checkpoint on Synth14), "
+    "'reallogs' (the same checkpoint on recorded-log frames) or none"
+)
 
 
 def _thresholds(text: str):
@@ -45,6 +48,10 @@ def _thresholds(text: str):
         from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_THRESHOLDS
 
         return SHIPPED_CHECKPOINT_THRESHOLDS
+    if text.lower() == "reallogs":
+        from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS
+
+        return SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS
     return tuple(float(v) for v in text.split(","))
 
 

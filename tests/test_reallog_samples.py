@@ -201,8 +201,19 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
     assert "| ngsim | 1 | 1 | 0 | 0 |" in printed and "| nuscenes | 1 | 1 | 0 | 0 |" in printed
     assert main(["evaluate", "--samples", str(out / "test")]) == 0
     table = capsys.readouterr().out
-    rows = {line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ") and "---" not in line}
-    assert {"ngsim", "nuscenes", "all"} <= rows
+    rows = {
+        line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("| ") and "---" not in line
+    }
+    assert {"ngsim", "nuscenes", "all"} <= set(rows)
+    assert main(["evaluate", "--samples", str(out / "test"), "--thresholds", "reallogs"]) == 0
+    gated = capsys.readouterr().out
+    assert "thresholds [135070.5312, 127436.1367]" in gated
+    gated_all = [line for line in gated.splitlines() if line.startswith("| all |")][0]
+
+    def decodes(line: str) -> float:
+        return float(line.rstrip(" |").rsplit("|", 1)[1])
+
+    assert decodes(gated_all) < decodes(rows["all"])  # the real-frame gate freezes agents: fewer decodes
     synth = tmp_path / "synth"
     assert main(["dataset", "--out", str(synth), "--types", "changing_lane", "--seeds", "900", "1", "--stride",
                  "120", "--quiet"]) == 0  # fmt: skip

@@ -29,6 +29,10 @@ SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "synt
 #: neighbours frozen before each level on the validation seeds; checkpoints/MODEL_CARD.md). The paper's thresholds are
 #: for nuPlan models.
 SHIPPED_CHECKPOINT_THRESHOLDS = (2959.606, 47484.2891)
+#: The same checkpoint's gate calibrated on frames of recorded logs (``te-planner calibrate --fractions 0.4 0.4`` on
+#: the real validation files; checkpoints/MODEL_CARD.md, "On recorded traffic"): the real frames' TE is ~70 times
+#: Synth14's, so the Synth14 thresholds freeze almost everyone there. ``--thresholds reallogs``.
+SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS = (135070.5312, 127436.1367)
 #: The checkpoint value that asks for random weights (smoke runs).
 RANDOM_WEIGHTS = "random"
 CHECKPOINT_ENV = "TE_GAMEFORMER_CHECKPOINT"
