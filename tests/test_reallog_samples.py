@@ -211,7 +211,7 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
     gated_all = [line for line in gated.splitlines() if line.startswith("| all |")][0]
 
     def decodes(line: str) -> float:
-        return float(line.rstrip(" |").rsplit("|", 1)[1])
+        return float(line.rstrip(" |").split("|")[-2])
 
     assert decodes(gated_all) < decodes(rows["all"])  # the real-frame gate freezes agents: fewer decodes
     synth = tmp_path / "synth"
@@ -226,3 +226,18 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
     assert len(files) == len(glob.glob(str(synth / "*.npz"))) + len(glob.glob(str(out / "test" / "*.npz")))
     assert read_sample(str(files.paths[0]))[EGO_VALID_KEY].shape == (80,)
     assert os.path.isfile(run / "epoch_1.pth")
+
+
+def test_the_kinematic_fan_keeps_speed_and_turns_both_ways():
+    from nuplan_te_planner.training.trainer import kinematic_fan_paths
+
+    t = torch.arange(1, 81, dtype=torch.float32) * 0.1
+    current = torch.tensor([[2.0, 1.0, 0.0, 10.0, 0.0]])  # 10 m/s along +x
+    paths = kinematic_fan_paths(current, t)[0]  # (6, 80, 2)
+    assert paths.shape == (6, 80, 2)
+    assert torch.allclose(paths[0, -1], torch.tensor([82.0, 1.0]))  # constant velocity
+    assert torch.allclose(paths[1, -1], torch.tensor([50.0, 1.0])) and torch.allclose(paths[2], current[0, :2])
+    assert torch.allclose(paths[3, -1], torch.tensor([102.0, 1.0]))
+    steps = torch.linalg.norm(torch.diff(paths[4:], dim=1), dim=-1)
+    assert torch.allclose(steps, torch.full_like(steps, 1.0), atol=1e-3)  # the turns keep the speed
+    assert paths[4, -1, 1] > 1.0 + 5 and paths[5, -1, 1] < 1.0 - 5  # left (+yaw) and right

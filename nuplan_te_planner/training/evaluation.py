@@ -3,7 +3,8 @@
 A sample's source: the ``source`` column of the real-log exporter's manifest (``samples.csv`` beside the split
 folders: ``ngsim``, ``nuscenes``, ``waymo``, ...), ``synth14`` for a file named after a Synth14 scenario type, else
 ``other`` (nuPlan samples). Every table gives the model (gate off unless thresholds are given) and the constant-velocity
-baseline (:func:`~.trainer.constant_velocity_metrics`) on the same frames, and their ratio.
+baseline (:func:`~.trainer.constant_velocity_metrics`) on the same frames, their ratio, and the best of six fixed
+kinematic modes (:func:`~.trainer.kinematic_fan_paths`): what a learned multimodal forecast has to beat.
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ def samples_by_source(samples: SampleFiles) -> Dict[str, SampleFiles]:
 def evaluation_rows(
     model: GameFormer, samples: SampleFiles, thresholds: Optional[Sequence[float]] = None, batch_size: int = 32
 ) -> List[dict]:
-    """Per source and for all: ``{"source", "frames", "model": metrics, "cv": metrics}``."""
+    """Per source and for all: ``{"source", "frames", "model": metrics, "cv": metrics, "fan": metrics}`` (the fan:
+    :func:`~.trainer.kinematic_fan_paths`, six fixed kinematic modes for the neighbours)."""
     model.set_thresholds(thresholds)
     groups = samples_by_source(samples)
     if len(groups) > 1:
@@ -67,6 +69,7 @@ def evaluation_rows(
             "frames": len(group),
             "model": evaluate(model, group, batch_size),
             "cv": constant_velocity_metrics(group),
+            "fan": constant_velocity_metrics(group, fan=True),
         }
         for source, group in groups.items()
     ]
@@ -77,8 +80,8 @@ def format_rows(rows: Sequence[dict]) -> str:
     lines = [
         "| source | frames | "
         + " | ".join(title + " m (CV, ratio)" for _, title in COLUMNS if "miss" not in title)
-        + " | miss rate (CV) | agent-decodes |",
-        "| --- | ---: |" + " ---: |" * (len(COLUMNS) + 1),
+        + " | miss rate (CV) | agent-decodes | fixed fan's best-of-6 ADE m (ratio to CV) |",
+        "| --- | ---: |" + " ---: |" * (len(COLUMNS) + 2),
     ]
     for row in rows:
         cells = []
@@ -89,6 +92,10 @@ def format_rows(rows: Sequence[dict]) -> str:
             cells.append(f"{model:.3f} ({cv:.3f}, {model / cv if cv else float('nan'):.2f}x)")
         nan = float("nan")
         miss = f"{row['model'].get('predictor_miss_rate', nan):.3f} ({row['cv'].get('predictor_miss_rate', nan):.3f})"
-        decodes = f"{row['model'].get('agent_decodes', float('nan')):.2f}"
-        lines.append(f"| {row['source']} | {row['frames']} | " + " | ".join(cells) + f" | {miss} | {decodes} |")
+        decodes = f"{row['model'].get('agent_decodes', nan):.2f}"
+        fan, cv_ade = row.get("fan", {}).get("predictor_ade", nan), row["cv"].get("predictor_ade", nan)
+        fan_cell = f"{fan:.3f} ({fan / cv_ade if cv_ade else nan:.2f}x)"
+        lines.append(
+            f"| {row['source']} | {row['frames']} | " + " | ".join(cells) + f" | {miss} | {decodes} | {fan_cell} |"
+        )
     return "\n".join(lines)

@@ -485,9 +485,39 @@ def evaluate(
     return _pool(totals)
 
 
-def constant_velocity_metrics(samples: torch.utils.data.Dataset, batch_size: int = 256) -> Dict[str, float]:
+#: The fixed fan of :func:`kinematic_fan_paths`: the current velocity scaled by these factors ...
+FAN_SPEED_SCALES = (1.0, 0.6, 0.0, 1.25)
+#: ... and the current speed turning at these yaw rates [rad/s].
+FAN_YAW_RATES_RAD_S = (0.08, -0.08)
+
+
+def kinematic_fan_paths(current: torch.Tensor, times_s: torch.Tensor) -> torch.Tensor:
+    """Six kinematic modes of agents at ``current`` ``(..., >=5)`` (x, y, heading, vx, vy; ego frame): the current
+    velocity scaled by :data:`FAN_SPEED_SCALES` and the current speed on arcs of :data:`FAN_YAW_RATES_RAD_S`, from
+    the direction of travel. No learning: the yardstick a learned multimodal forecast has to beat.
+
+    :return: ``(..., 6, T, 2)`` positions at ``times_s`` ``(T,)``.
+    """
+    xy, velocity = current[..., None, None, :2], current[..., None, None, 3:5]
+    t = times_s[:, None]
+    straight = [xy + scale * velocity * t for scale in FAN_SPEED_SCALES]
+    speed = torch.linalg.norm(current[..., 3:5], dim=-1)[..., None, None]  # (..., 1, 1)
+    direction = torch.atan2(current[..., 4], current[..., 3])[..., None, None]
+    turns = []
+    for rate in FAN_YAW_RATES_RAD_S:
+        angle = direction + rate * t
+        dx = speed / rate * (torch.sin(angle) - torch.sin(direction))
+        dy = -speed / rate * (torch.cos(angle) - torch.cos(direction))
+        turns.append(xy + torch.cat([dx, dy], dim=-1)[..., None, :, :])
+    return torch.cat(straight + turns, dim=-3)
+
+
+def constant_velocity_metrics(
+    samples: torch.utils.data.Dataset, batch_size: int = 256, fan: bool = False
+) -> Dict[str, float]:
     """:func:`evaluate`'s motion metrics of the constant-velocity baseline on ``samples``: every agent keeps its
-    current velocity (ego frame) for 8 s, the ego along its current heading; one mode each."""
+    current velocity (ego frame) for 8 s, the ego along its current heading; one mode each. ``fan``: the neighbours
+    get the six modes of :func:`kinematic_fan_paths` instead (best of six; the most likely is constant velocity)."""
     totals: Dict[str, float] = {}
     t = torch.arange(1, 81, dtype=torch.float32) * 0.1  # s
     for batch in iterate_batches(samples, batch_size):
@@ -495,9 +525,20 @@ def constant_velocity_metrics(samples: torch.utils.data.Dataset, batch_size: int
         n = batch["neighbor_agents_future"].shape[1]
         plan = torch.zeros(len(ego), 80, 3)
         plan[..., 0], plan[..., 1] = ego[:, None, 3] * t, ego[:, None, 4] * t  # body frame = ego frame now
-        agents = torch.zeros(len(ego), 1 + n, 1, 80, 2)
-        agents[:, 1:, 0] = neighbors[:, :n, None, :2] + neighbors[:, :n, None, 3:5] * t[:, None]
-        best = torch.zeros(len(ego), 1 + n, dtype=torch.long)
+        agents = torch.zeros(len(ego), 1 + n, 6 if fan else 1, 80, 2)
+        if fan:
+            agents[:, 1:] = kinematic_fan_paths(neighbors[:, :n], t)
+        else:
+            agents[:, 1:, 0] = neighbors[:, :n, None, :2] + neighbors[:, :n, None, 3:5] * t[:, None]
+        truth = batch["neighbor_agents_future"][:, :n]
+        if fan:  # the best of the modes, as the model's (mean distance over the observed steps)
+            observed = observed_mask(truth)
+            distance = torch.linalg.norm(agents[:, 1:] - truth[:, :, None, :, :2], dim=-1)  # (B, n, 6, T)
+            weight = observed[:, :, None].float()
+            best_neighbors = ((distance * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)).argmin(-1)
+            best = torch.cat([torch.zeros(len(ego), 1, dtype=torch.long), best_neighbors], dim=1)
+        else:
+            best = torch.zeros(len(ego), 1 + n, dtype=torch.long)
         metrics = motion_metrics(
             plan,
             agents,
@@ -505,7 +546,7 @@ def constant_velocity_metrics(samples: torch.utils.data.Dataset, batch_size: int
             batch["ego_agent_future"],
             batch["neighbor_agents_future"],
             ego_future_valid=batch.get(EGO_VALID_KEY),
-            likely=best,
+            likely=torch.zeros_like(best),
             neighbor_current=neighbors[:, :, :2],
         )
         _add(totals, metrics)
