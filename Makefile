@@ -3,7 +3,7 @@ PYTHON ?= python3
 # The CPU build that installs from this machine's disk; a plain `pip install torch` would pull a multi-GB CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install test lint bench fuzz demo nuplan submission-check train reallogs reallogs-check
+.PHONY: install test lint bench fuzz demo nuplan submission-check train reallogs reallogs-check synth14-seeds
 
 # A GameFormer-Planner state dict for the demo and the nuPlan runs (empty: the shipped checkpoints/synth14_gameformer.pth;
 # random: random weights)
@@ -44,6 +44,14 @@ bench:
 demo:
 	$(PYTHON) -m nuplan_te_planner.cli simulate --planner te_planner --scenarios-per-type 1 --seed 0 --workers 2 --preset synth14 $(DEMO_OPTIONS) --out results/demo $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 	$(PYTHON) -m nuplan_te_planner.cli render --type waiting_for_pedestrian_to_cross --seed 0 --preset synth14 $(DEMO_OPTIONS) --out results/demo/pictures $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+
+# Synth14's held-out evaluation seeds (never trained, calibrated or tuned on): one scenario per type and seed, all
+# three challenges, the per-seed table and the worst scenario per type (results/seeds_<SEEDS>/); PLANNER=expert_replay
+# or idm_follower for the reference rows.
+SEEDS ?= 2-11
+PLANNER ?= te_planner
+synth14-seeds:
+	$(PYTHON) -m nuplan_te_planner.cli simulate --planner $(PLANNER) $(if $(filter te_planner,$(PLANNER)),--preset synth14 $(DEMO_OPTIONS)) --seeds $(SEEDS) --workers 2 --quiet --out results/seeds_$(subst -,_,$(SEEDS))_$(PLANNER) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 # The TE planner (shipped checkpoint, its preset) on every scenario of the recorded logs in $(REALLOGS), all three
 # challenges, leaderboards per source and per log file (results/reallogs/).

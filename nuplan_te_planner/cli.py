@@ -71,7 +71,28 @@ def _planner_spec(args: argparse.Namespace):
     return PlannerSpec(getattr(args, "planner", "te_planner"), args.checkpoint, device=args.device, **options)
 
 
+def _seeds(text: str) -> List[int]:
+    """``"2-11"``, ``"0,1"`` or ``"2-5,9"`` -> the seeds, in order."""
+    seeds: List[int] = []
+    try:
+        for part in text.split(","):
+            first, _, last = part.strip().partition("-")
+            seeds.extend(range(int(first), int(last or first) + 1))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"seeds must look like 2-11 or 0,1 or 2-5,9, got {text!r}") from error
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"no seed in {text!r}")
+    return list(dict.fromkeys(seeds))
+
+
+def _seed_text(seeds: List[int]) -> str:
+    contiguous = seeds == list(range(seeds[0], seeds[0] + len(seeds)))
+    return f"{seeds[0]}-{seeds[-1]}" if contiguous and len(seeds) > 1 else ",".join(map(str, seeds))
+
+
 def _simulate(args: argparse.Namespace) -> int:
+    import os
+
     from nuplan_te_planner.runner.suite import run_suite, runtime_rows, write_results
 
     challenges = list(CHALLENGES) if args.challenge == "all" else [args.challenge]
@@ -98,13 +119,20 @@ def _simulate(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         reallog_scenarios=reallog_scenarios,
         reallog_window=window,
+        seeds=args.seeds,
     )
     table = write_results(results, args.out, per_file=args.suite == "reallogs", skipped=skipped)
     if args.suite == "reallogs":
         print(f"\n{args.planner} on {len(reallog_scenarios)} recorded-log scenarios; scores x100, per source\n")
+    elif args.seeds is not None:
+        print(f"\n{args.planner} on {args.suite}, seeds {_seed_text(args.seeds)}, one per type and seed; scores x100\n")
     else:
         print(f"\n{args.planner} on {args.suite} ({args.scenarios_per_type} per type, seed {args.seed}); scores x100\n")
     print(table)
+    if args.suite == "synth14" and os.path.isfile(os.path.join(args.out, "leaderboard_seeds.md")):
+        for name, title in (("leaderboard_seeds", "per seed"), ("worst", "the worst scenario per type")):
+            with open(os.path.join(args.out, f"{name}.md")) as f:
+                print(f"\n{title}\n\n{f.read().rstrip()}")
     for row in runtime_rows(results):
         print(
             f"\n{row['challenge']}: {row['planner_calls']} planner calls, median {row['median_ms']} ms, "
@@ -552,6 +580,13 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--planner", default="te_planner", choices=PLANNERS)
     sim.add_argument("--scenarios-per-type", type=int, default=1)
     sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument(
+        "--seeds",
+        type=_seeds,
+        default=None,
+        help="Synth14: several seeds, one scenario per type each, e.g. 2-11 (the held-out evaluation seeds: never "
+        "used to train, calibrate or tune); adds the per-seed table and the worst scenario per type",
+    )
     sim.add_argument("--types", nargs="+", default=None, help="scenario types (default: all 14)")
     sim.add_argument("--workers", type=int, default=2)
     _add_planner_options(sim)

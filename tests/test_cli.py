@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import importlib.util
 
@@ -106,3 +107,31 @@ def test_nuplan_prints_run_simulation_commands_or_says_the_devkit_is_missing(cap
         assert f"+simulation={challenge}" in line and "planner=te_gameformer" in line
         assert "scenario_builder=synth14" in line and line.endswith("worker=sequential")
         assert f"/{challenge}" in line  # nuPlan's aggregator needs the challenge in the output path
+
+
+def test_simulate_over_several_seeds_gives_the_seed_table_and_the_worst_per_type(tmp_path, capsys):
+    from nuplan_te_planner.cli import _seeds
+
+    assert _seeds("2-5,9") == [2, 3, 4, 5, 9] and _seeds("0,1") == [0, 1] and _seeds("7") == [7]
+    with pytest.raises(argparse.ArgumentTypeError):
+        _seeds("two-eleven")
+    types = ["stopping_with_lead", "changing_lane"]
+    args = ["simulate", "--planner", "expert_replay", "--challenge", "closed_loop_nonreactive_agents", "--seeds",
+            "2-3", "--types", *types, "--workers", "1", "--quiet", "--out", str(tmp_path)]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "seeds 2-3" in out and "per seed" in out and "the worst scenario per type" in out
+    with open(tmp_path / "metrics_closed_loop_nonreactive_agents.csv", newline="") as f:
+        scores = {row["scenario"]: float(row["score"]) for row in csv.DictReader(f)}
+    assert sorted(scores) == sorted(f"{t}_{s}" for t in types for s in (2, 3))  # one per type and seed
+    with open(tmp_path / "leaderboard_seeds.csv", newline="") as f:
+        rows = {row["seed"]: row for row in csv.DictReader(f)}
+    assert set(rows) == {"2", "3", "all"} and rows["all"]["scenarios"] == "4"
+    mean = 100 * sum(scores.values()) / len(scores)
+    assert float(rows["all"]["NR-CLS"]) == pytest.approx(mean, abs=0.01)
+    assert int(rows["all"]["NR-CLS < 80"]) == sum(v < 0.8 for v in scores.values())
+    with open(tmp_path / "worst.csv", newline="") as f:
+        worst = {row["scenario type"]: row for row in csv.DictReader(f)}
+    for t in types:
+        low = min((v, k) for k, v in scores.items() if k.startswith(t))
+        assert worst[t]["worst NR-CLS (seed)"] == f"{100 * low[0]:.2f} ({low[1].rsplit('_', 1)[1]})"

@@ -108,8 +108,12 @@ def run_suite(
     progress: bool = True,
     reallog_scenarios: Optional[Sequence[Tuple[str, int, str]]] = None,
     reallog_window=None,
+    seeds: Optional[Sequence[int]] = None,
 ) -> List[ScenarioResult]:
     """Every (scenario, challenge) pair; ``workers`` processes (1 runs in this process).
+
+    Synth14: ``scenarios_per_type`` seeds per type from ``seed`` on, or the listed ``seeds`` (one scenario per type
+    and seed).
 
     ``reallog_scenarios``: ``(file, index, token)`` of recorded-log scenarios (:func:`nuplan_te_planner.reallogs.
     load_suite`, cut with ``reallog_window``, a :class:`~nuplan_te_planner.reallogs.WindowConfig`) to run instead of
@@ -135,9 +139,8 @@ def run_suite(
         unknown = set(names) - set(FAMILIES)
         if unknown:
             raise KeyError(f"unknown scenario types {sorted(unknown)}; known: {sorted(FAMILIES)}")
-        jobs = [
-            (name, seed + k, challenge) for challenge in challenges for name in names for k in range(scenarios_per_type)
-        ]
+        chosen = list(seeds) if seeds is not None else [seed + k for k in range(scenarios_per_type)]
+        jobs = [(name, s, challenge) for challenge in challenges for name in names for s in chosen]
     bar = tqdm(total=len(jobs), desc=f"{spec.name}", unit="run", disable=not progress)
     results: List[ScenarioResult] = []
     threads = max(1, (os.cpu_count() or 1) // max(workers, 1))
@@ -187,6 +190,49 @@ def leaderboard(results: Sequence[ScenarioResult], group_by_file: bool = False) 
     return header, rows
 
 
+def seed_of(token: str) -> Optional[int]:
+    """The seed of a Synth14 scenario token ``<type>_<seed>`` (None for other tokens)."""
+    tail = token.rsplit("_", 1)[-1]
+    return int(tail) if "/" not in token and tail.isdigit() else None
+
+
+def seed_table(results: Sequence[ScenarioResult]) -> Tuple[List[str], List[List[str]]]:
+    """Rows: every Synth14 seed and ``all`` (the mean over every scenario); columns: the challenges' scores x100 and,
+    per challenge, the scenarios below 80."""
+    challenges = [c for c in CHALLENGES if any(r.challenge == c for r in results)]
+    seeds = sorted({s for s in (seed_of(r.token) for r in results) if s is not None})
+    header = (
+        ["seed", "scenarios"]
+        + [CHALLENGE_COLUMNS[c] for c in challenges]
+        + [f"{CHALLENGE_COLUMNS[c]} < 80" for c in challenges]
+    )
+    rows = []
+    for seed in seeds + [None]:
+        chosen = [r for r in results if seed is None or seed_of(r.token) == seed]
+        per = {c: [r.score for r in chosen if r.challenge == c] for c in challenges}
+        rows.append(
+            ["all" if seed is None else str(seed), str(max(len(v) for v in per.values()))]
+            + [f"{100 * statistics.fmean(per[c]):.2f}" for c in challenges]
+            + [str(sum(score < 0.8 for score in per[c])) for c in challenges]
+        )
+    return header, rows
+
+
+def worst_table(results: Sequence[ScenarioResult]) -> Tuple[List[str], List[List[str]]]:
+    """Rows: every scenario type; per challenge its worst scenario's score x100 and seed."""
+    challenges = [c for c in CHALLENGES if any(r.challenge == c for r in results)]
+    header = ["scenario type"] + [f"worst {CHALLENGE_COLUMNS[c]} (seed)" for c in challenges]
+    rows = []
+    for name in sorted({r.scenario_type for r in results}):
+        cells = []
+        for c in challenges:
+            subset = [r for r in results if r.scenario_type == name and r.challenge == c]
+            worst = min(subset, key=lambda r: (r.score, r.token)) if subset else None
+            cells.append("-" if worst is None else f"{100 * worst.score:.2f} ({seed_of(worst.token)})")
+        rows.append([name] + cells)
+    return header, rows
+
+
 def markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(["---"] + ["---:"] * (len(header) - 1)) + " |"]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
@@ -221,6 +267,8 @@ def write_results(
 
     ``per_file`` (recorded logs): also ``leaderboard_files.csv`` / ``.md``, one row per log file; ``skipped``:
     :class:`~nuplan_te_planner.reallogs.SkippedWindow` entries, written to ``skipped.csv`` (the leaderboard's notes).
+    Synth14 results of several seeds also give ``leaderboard_seeds.csv`` / ``.md`` (:func:`seed_table`) and
+    ``worst.csv`` / ``.md`` (:func:`worst_table`).
     """
     os.makedirs(out, exist_ok=True)
     header, rows = leaderboard(results)
@@ -235,6 +283,15 @@ def write_results(
             csv.writer(f).writerows([file_header, *file_rows])
         with open(os.path.join(out, "leaderboard_files.md"), "w") as f:
             f.write(markdown(file_header, file_rows) + "\n")
+    if len({seed_of(r.token) for r in results} - {None}) > 1:
+        for name, (extra_header, extra_rows) in (
+            ("leaderboard_seeds", seed_table(results)),
+            ("worst", worst_table(results)),
+        ):
+            with open(os.path.join(out, f"{name}.csv"), "w", newline="") as f:
+                csv.writer(f).writerows([extra_header, *extra_rows])
+            with open(os.path.join(out, f"{name}.md"), "w") as f:
+                f.write(markdown(extra_header, extra_rows) + "\n")
     if per_file or skipped:
         with open(os.path.join(out, "skipped.csv"), "w", newline="") as f:
             writer = csv.writer(f)
