@@ -133,5 +133,5 @@ def test_simulate_over_several_seeds_gives_the_seed_table_and_the_worst_per_type
     with open(tmp_path / "worst.csv", newline="") as f:
         worst = {row["scenario type"]: row for row in csv.DictReader(f)}
     for t in types:
-        low = min((v, k) for k, v in scores.items() if k.startswith(t))
-        assert worst[t]["worst NR-CLS (seed)"] == f"{100 * low[0]:.2f} ({low[1].rsplit('_', 1)[1]})"
+        low = min((v, int(k.rsplit("_", 1)[1])) for k, v in scores.items() if k.startswith(t))
+        assert worst[t]["worst NR-CLS (seed)"] == f"{100 * low[0]:.2f} ({low[1]})"

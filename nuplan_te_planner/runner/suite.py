@@ -219,7 +219,7 @@ def seed_table(results: Sequence[ScenarioResult]) -> Tuple[List[str], List[List[
 
 
 def worst_table(results: Sequence[ScenarioResult]) -> Tuple[List[str], List[List[str]]]:
-    """Rows: every scenario type; per challenge its worst scenario's score x100 and seed."""
+    """Rows: every scenario type; per challenge its worst scenario's score x100 and seed (the lowest seed of a tie)."""
     challenges = [c for c in CHALLENGES if any(r.challenge == c for r in results)]
     header = ["scenario type"] + [f"worst {CHALLENGE_COLUMNS[c]} (seed)" for c in challenges]
     rows = []
@@ -227,7 +227,7 @@ def worst_table(results: Sequence[ScenarioResult]) -> Tuple[List[str], List[List
         cells = []
         for c in challenges:
             subset = [r for r in results if r.scenario_type == name and r.challenge == c]
-            worst = min(subset, key=lambda r: (r.score, r.token)) if subset else None
+            worst = min(subset, key=lambda r: (r.score, seed_of(r.token) or 0, r.token)) if subset else None
             cells.append("-" if worst is None else f"{100 * worst.score:.2f} ({seed_of(worst.token)})")
         rows.append([name] + cells)
     return header, rows
