@@ -131,6 +131,8 @@ def test_export_writes_each_group_to_one_split_resumes_and_skips_bad_files(tmp_p
     again = export_reallogs([str(logs)], str(out), RealLogSampleConfig(stride=10), rule)  # resumed: nothing redone
     assert [r.samples for r in again] == [r.samples for r in results]
     assert {p: os.path.getmtime(p) for p in glob.glob(str(out / "*" / "*.npz"))} == before
+    with pytest.raises(ValueError, match="other settings"):  # a resumed export cannot split otherwise
+        export_reallogs([str(logs)], str(out), RealLogSampleConfig(stride=10), SplitRule(test_groups=("*",)))
 
 
 def _outputs(batch: int, agents: int, levels: int = 2):

@@ -218,6 +218,29 @@ def export_log_file(path: str, out_dir: str, config: RealLogSampleConfig, rule: 
     return result
 
 
+SETTINGS_FILE = "export.json"
+
+
+def _check_settings(out_dir: str, config: RealLogSampleConfig, rule: SplitRule) -> None:
+    """A resumed export must cut and split as the first one did (a file already done keeps its split): another
+    setting in the same folder is refused, naming the folder."""
+    settings = {
+        "config": asdict(config),
+        "rule": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(rule).items()},
+    }
+    path = os.path.join(out_dir, SETTINGS_FILE)
+    if os.path.isfile(path):
+        with open(path) as f:
+            saved = json.load(f)
+        if saved != settings:
+            raise ValueError(
+                f"{out_dir} holds an export with other settings ({saved}); export into another folder or remove it"
+            )
+        return
+    with open(path, "w") as f:
+        json.dump(settings, f, indent=1)
+
+
 def _export_task(task) -> FileExport:
     return export_log_file(*task)
 
@@ -233,6 +256,7 @@ def export_reallogs(
     and ``out_dir/samples.csv``; a stopped export resumes at the first file it had not finished."""
     files = find_log_files(paths)
     os.makedirs(out_dir, exist_ok=True)
+    _check_settings(out_dir, config, rule)
     tasks = [(path, out_dir, config, rule) for path in files]
     if workers <= 1:
         results = [_export_task(task) for task in tasks]
