@@ -93,6 +93,11 @@ PLAN_STAGES = (
 SCORE_TIE_TOLERANCE = 1e-9
 
 
+#: The planner's scorer: nuPlan's metrics, with 0.55 s of margin on the 0.95 s time-to-collision bound wherever a
+#: candidate keeps it (1.5 s in all; see :attr:`ScorerConfig.ttc_margin_s` and docs/design.md).
+PLANNER_SCORER = ScorerConfig(ttc_margin_s=0.55)
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """Everything the planner step can be told. Defaults: the paper's Test14-random thresholds, nuPlan's metrics.
@@ -113,6 +118,8 @@ class PlannerConfig:
         this time and the planner head's plan after it. None (default): the winner throughout. At least the LQR
         tracker's look-ahead (1 s), so that the reference the tracker steers towards is the winner's.
     :param device: torch device of the model.
+    :param scorer: the candidates' metrics: nuPlan's, with the planner's margin on the time-to-collision bound
+        (:data:`PLANNER_SCORER`).
     """
 
     thresholds: Optional[Tuple[float, ...]] = (30.0, 28.0)
@@ -129,7 +136,7 @@ class PlannerConfig:
     hybrid_horizon_s: Optional[float] = None
     device: str = "cpu"
     features: FeatureConfig = field(default_factory=FeatureConfig)
-    scorer: ScorerConfig = field(default_factory=ScorerConfig)
+    scorer: ScorerConfig = field(default_factory=lambda: PLANNER_SCORER)
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
     map: MapConfig = field(default_factory=MapConfig)
     lqr: LQRConfig = field(default_factory=LQRConfig)
@@ -471,7 +478,7 @@ class TEPlanner:
         with timed(report.timings_ms, "rollouts"):
             rollout = simulate_tracking(poses, ego_state, scoring_steps, cfg.lqr, cfg.bicycle, cfg.vehicle)
         with timed(report.timings_ms, "metrics"):
-            scores = self.scorer.score(rollout, forecasts, scoring_map, timings_ms=report.timings_ms)
+            scores = self.scorer.score(rollout, forecasts, scoring_map, timings_ms=report.timings_ms, history=scene.ego)
         total = np.where(finite, np.nan_to_num(scores.total, nan=0.0), -1.0)
         report.scores = scores
         # the best total, ties (to SCORE_TIE_TOLERANCE: rounding noise, e.g. of UTM-scale coordinates) broken by the

@@ -8,7 +8,9 @@ The file was recorded with the planner as it was before the step's speed work (c
 per-stage timings), so the test holds that work to the old outputs. It names the checkpoint's sha256: shipping
 another checkpoint changes the outputs, and the record is then made again (with the code unchanged) for it. A fix
 that is meant to change what the planner does (not speed work) is recorded anew in the same commit, which says so:
-the route path's first lane and the proposals' geometry at junction turns (2026-12-18) were.
+the route path's first lane and the proposals' geometry at junction turns (2026-12-18) were, and so were the
+scorer's progress yardstick, TTC margin and comfort over the executed history and the stopping, yielding and
+distance-blended proposals (2026-12-19).
 """
 
 from __future__ import annotations

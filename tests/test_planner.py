@@ -13,7 +13,7 @@ from nuplan_te_planner.model import GameFormer
 from nuplan_te_planner.planner import CANDIDATE_SOURCES, PLAN_STAGES, PlannerConfig, TEPlanner
 from nuplan_te_planner.scenarios import AgentSpec, RoadSpec, make_scene, traffic_scene
 from nuplan_te_planner.scene import AgentsHistory, AgentType, LaneSet, MapContext, Scene, TrafficLightStatus
-from nuplan_te_planner.scoring import METRIC_GROUPS
+from nuplan_te_planner.scoring import METRIC_GROUPS, ProposalConfig
 
 RULES = PlannerConfig(candidate_sources=("centerline",), forecast_mode="constant_velocity")
 
@@ -75,11 +75,18 @@ def test_a_candidate_that_rear_ends_the_lead_car_is_not_chosen(model):
 
 
 def test_stopping_fallback_when_every_candidate_collides(model):
+    """PDM-Closed's grid alone: every proposal reaches the stopped car; the fallback brakes at 4.05 m/s^2. With the
+    stopping proposal (the default) that one is scored, wins and stops short of the car as well."""
     scene = make_scene(ego_speed_mps=10.0, agents=[AgentSpec(22.0, 0.0, 0.0, 0.0)])
-    result = TEPlanner(model, config=RULES).plan(scene)
+    grid_only = dataclasses.replace(RULES, proposals=ProposalConfig(stop_deceleration_mps2=None, yield_horizon_s=None))
+    result = TEPlanner(model, config=grid_only).plan(scene)
     assert result.report.decision == "fallback_stop"
     assert result.trajectory.speed_mps[-1] == 0.0
     assert result.trajectory.pose[:, 0].max() + 4.049 < 22.0 - 2.3  # braking at 4.05 m/s^2 stops in 12.3 m
+    with_stop = TEPlanner(model, config=RULES).plan(scene)
+    assert with_stop.report.decision == "scored"
+    assert with_stop.report.scores.metrics["no_ego_at_fault_collisions"][with_stop.report.chosen] == 1.0
+    assert with_stop.trajectory.pose[:40, 0].max() + 4.049 < 22.0 - 2.3
 
 
 def test_a_candidate_leaving_the_drivable_area_is_not_chosen(model):

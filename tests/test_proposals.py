@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from nuplan_te_planner.control import PACIFICA
 from nuplan_te_planner.scenarios.families import generate
 from nuplan_te_planner.scene import AgentsHistory, Scene
 from nuplan_te_planner.scoring import ProposalConfig, ScoringMap, centerline_proposals, constant_velocity_forecasts
@@ -96,3 +97,65 @@ def test_proposals_at_the_speed_limit_keep_it_around_the_turn(scenario, ego_offs
     # the lateral blend into the proposal's offset adds at most ~1 m/s across; the rest is along the proposal
     np.testing.assert_allclose(step_m / DT, limit, rtol=0.03)
     assert np.abs(np.diff(step_m, axis=1)).max() / DT < 0.1 * limit
+
+
+def test_one_proposal_brakes_to_a_standstill_where_the_others_drive_on(scenario):
+    """PDM-Closed's grid never stops on a free road; the extra proposal on the route path brakes at
+    ``stop_deceleration_mps2`` to a standstill, so that yielding to an agent that is no IDM leader is a candidate."""
+    scene = scene_at(scenario, (-115.1, -30.0, np.pi / 2), 6.0)
+    scoring_map = ScoringMap(scene)
+    forecasts = constant_velocity_forecasts(scene, STEPS, DT)
+    config = ProposalConfig()
+    proposals = centerline_proposals(scene, scoring_map, forecasts, STEPS, DT, config)
+    grid = len(config.lateral_offsets_m) * len(config.speed_fractions)
+    assert proposals.shape == (grid + 1, STEPS + 1, 3)
+    speed = np.linalg.norm(np.diff(proposals[:, :, :2], axis=1), axis=-1) / DT
+    stop_distance = 6.0**2 / (2 * config.stop_deceleration_mps2)
+    travelled = np.linalg.norm(proposals[-1, -1, :2] - proposals[-1, 0, :2])
+    assert travelled == pytest.approx(stop_distance, rel=0.05) and speed[-1, -5:].max() < 1e-6
+    assert speed[:grid, -1].min() > 1.0  # the grid's slowest drives on at 20% of the limit
+    plain = centerline_proposals(scene, scoring_map, forecasts, STEPS, DT, replace(config, stop_deceleration_mps2=None))
+    np.testing.assert_array_equal(plain, proposals[:grid])
+
+
+def test_a_yielding_proposal_stops_short_of_where_an_agent_will_cross(scenario):
+    """A pedestrian 25 m ahead walks across the route path: one more proposal drives on and stops in front of the
+    place it crosses; with nobody crossing there is none, and with the pedestrian walking along the path (a leader
+    of the grid's IDM, not a crossing) neither."""
+    from nuplan_te_planner.scene import AgentType
+    from nuplan_te_planner.scoring import AgentForecasts
+
+    scene = scene_at(scenario, (-115.1, -60.0, np.pi / 2), 6.0)
+    scoring_map = ScoringMap(scene)
+    config = ProposalConfig()
+    grid = len(config.lateral_offsets_m) * len(config.speed_fractions) + 1
+    steps = 2 * STEPS  # 8 s: the yielding proposal has come to its standstill
+    t = np.arange(steps + 1) * DT
+
+    def walker(heading: float) -> AgentForecasts:
+        start = np.array([-115.1 - 6.0, -35.0]) if heading == 0.0 else np.array([-115.1, -35.0])
+        xy = start + 1.4 * t[:, None] * np.array([np.cos(heading), np.sin(heading)])
+        pose = np.concatenate([xy, np.full((len(t), 1), heading)], -1)[None, None]
+        return AgentForecasts(
+            ("walker",),
+            np.array([int(AgentType.PEDESTRIAN)]),
+            np.array([[0.7, 0.7]]),
+            pose,
+            np.full((1, 1, len(t)), 1.4),
+            np.ones((1, 1)),
+            np.zeros(1, dtype=bool),
+        )
+
+    crossing = centerline_proposals(scene, scoring_map, walker(0.0), steps, DT, config)
+    assert crossing.shape[0] == grid + 1
+    yielding = crossing[-1]
+    path = scoring_map.route_path
+    s_end = path.project(yielding[-1:, :2])[0][0]
+    s_walk = path.project(np.array([[-115.1, -35.0]]))[0][0]
+    front = s_end + PACIFICA.front_length_m
+    assert s_walk - 6.0 < front < s_walk - 0.5  # stopped in front of the crossing, not in it
+    assert np.linalg.norm(yielding[-1, :2] - yielding[-2, :2]) / DT < 0.2  # all but stopped
+    nobody = constant_velocity_forecasts(scene, steps, DT)
+    assert centerline_proposals(scene, scoring_map, nobody, steps, DT, config).shape[0] == grid
+    along = centerline_proposals(scene, scoring_map, walker(np.pi / 2), steps, DT, config)
+    assert along.shape[0] == grid

@@ -252,3 +252,70 @@ def test_cached_and_fresh_maps_score_alike():
     fresh = CandidateScorer(config).score(rollout, forecasts, ScoringMap(scene))
     assert cache.hits == 1
     np.testing.assert_array_equal(cached.total, fresh.total)
+
+
+def test_a_candidate_that_breaks_the_ttc_bound_is_no_yardstick_for_the_progress_of_one_that_yields():
+    """A car 11 m ahead at 5 m/s: accelerating from 2 m/s at 2 m/s^2 closes in on it within the TTC bound without
+    touching it, braking to a stop keeps the bound. PDM-Closed's rule measures the braking candidate's progress
+    against the other's and multiplies it by 0 (below 20% of it); the default measures it against the best candidate
+    that keeps the bound: itself."""
+    scene = make_scene(ego_speed_mps=2.0, agents=[AgentSpec(11.0, 0.0, 0.0, 5.0)])
+    candidates = [profile(2.0, accel=2.0), profile(2.0, accel=-2.0)]
+    pdm = score(scene, candidates, config=ScorerConfig(progress_reference="multipliers"))
+    ours = score(scene, candidates)
+    for result in (pdm, ours):
+        assert result.metrics["time_to_collision_within_bound"].tolist() == [0.0, 1.0]
+    assert pdm.metrics["no_ego_at_fault_collisions"][0] == 1.0  # the rusher passes the multipliers ...
+    assert pdm.metrics["ego_is_making_progress"][1] == 0.0 and pdm.total[1] == 0.0  # ... and sets the yardstick
+    assert ours.metrics["ego_progress"][1] == 1.0 and ours.total[1] > ours.total[0]
+    with pytest.raises(ValueError, match="progress_reference"):
+        ScorerConfig(progress_reference="expert")
+
+
+def test_comfort_judges_a_rollout_after_the_executed_history_as_nuplan_judges_the_driven_series():
+    """The ego has accelerated at +2 m/s^2 for 2 s; a candidate that brakes at -3 m/s^2 from now on is smooth on its
+    own, but right after the executed acceleration its longitudinal jerk breaks nuPlan's bound; one that keeps
+    accelerating does not."""
+    from dataclasses import replace
+
+    from nuplan_te_planner.control import Rollout
+
+    scene = make_scene(ego_speed_mps=8.0)
+    t = np.arange(41) * DT
+    braking = 8.0 * t - 1.5 * t**2
+    keeping = 8.0 * t + 1.0 * t**2
+    pose = np.zeros((2, 41, 3))
+    pose[0, :, 0], pose[1, :, 0] = braking, keeping
+    rollout = Rollout(
+        time_s=t,
+        pose=pose,
+        speed_mps=np.stack([8.0 - 3.0 * t, 8.0 + 2.0 * t]),
+        acceleration_mps2=np.stack([np.full(41, -3.0), np.full(41, 2.0)]),
+        steering_angle_rad=np.zeros((2, 41)),
+        yaw_rate_rps=np.zeros((2, 41)),
+        yaw_acceleration_rps2=np.zeros((2, 41)),
+    )
+    past = scene.ego
+    n = len(past.time_s)
+    history = replace(past, acceleration_body=np.tile([2.0, 0.0], (n, 1)))
+    forecasts = constant_velocity_forecasts(scene, 40, DT)
+    scorer = CandidateScorer()
+    alone = scorer.score(rollout, forecasts, ScoringMap(scene))
+    after = scorer.score(rollout, forecasts, ScoringMap(scene), history=history)
+    assert alone.metrics["ego_is_comfortable"].tolist() == [1.0, 1.0]
+    assert after.metrics["ego_is_comfortable"].tolist() == [0.0, 1.0]
+    no_history = CandidateScorer(ScorerConfig(comfort_history_s=0.0)).score(
+        rollout, forecasts, ScoringMap(scene), history=history
+    )
+    assert no_history.metrics["ego_is_comfortable"].tolist() == [1.0, 1.0]
+
+
+def test_the_ttc_margin_prefers_the_candidate_that_keeps_it_and_never_leaves_the_planner_without_a_choice():
+    """Closing in on a car 20 m ahead (5 m/s) from 10 m/s: braking at 1.0 m/s^2 keeps nuPlan's 0.95 s bound but not
+    1.5 s, braking at 1.2 m/s^2 keeps both. With the margin the first loses its TTC score; alone, it keeps it."""
+    scene = make_scene(ego_speed_mps=10.0, agents=[AgentSpec(20.0, 0.0, 0.0, 5.0)])
+    gentle, firmer = profile(10.0, accel=-1.0), profile(10.0, accel=-1.2)
+    margin = ScorerConfig(ttc_margin_s=0.55)
+    assert score(scene, [gentle, firmer]).metrics["time_to_collision_within_bound"].tolist() == [1.0, 1.0]
+    assert score(scene, [gentle, firmer], config=margin).metrics["time_to_collision_within_bound"].tolist() == [0, 1]
+    assert score(scene, [gentle], config=margin).metrics["time_to_collision_within_bound"].tolist() == [1.0]

@@ -47,8 +47,9 @@ class PlannerSpec:
 
     def planner_config(self):
         """The TE planner's :class:`~nuplan_te_planner.planner.PlannerConfig` (validated on construction)."""
-        from nuplan_te_planner.planner import PlannerConfig
-        from nuplan_te_planner.scoring import ScorerConfig
+        from dataclasses import replace
+
+        from nuplan_te_planner.planner import PLANNER_SCORER, PlannerConfig
 
         sources = {} if self.candidate_sources is None else {"candidate_sources": tuple(self.candidate_sources)}
         return PlannerConfig(
@@ -56,7 +57,7 @@ class PlannerSpec:
             forecast_mode=self.forecast_mode,
             hybrid_horizon_s=self.hybrid_horizon_s,
             device=self.device,
-            scorer=ScorerConfig(progress_on_route_only=self.progress_on_route_only),
+            scorer=replace(PLANNER_SCORER, progress_on_route_only=self.progress_on_route_only),
             **sources,
         )
 

@@ -1,10 +1,12 @@
 """Centre-line proposals in the manner of PDM-Closed: lateral offsets x target speeds along the route, IDM-driven.
 
 Each proposal follows the route path (:class:`~nuplan_te_planner.scoring.scene_map.ReferencePath`) shifted
-sideways by an offset (the ego's current offset blends into it over ``offset_settle_s``), with its speed given by the
+sideways by an offset (the ego's current offset blends into it over the distance covered in ``offset_settle_s`` at
+the current speed, at least ``offset_settle_min_m``), with its speed given by the
 Intelligent Driver Model towards ``fraction x speed limit``. The IDM's leaders are the agents inside the proposal's
 corridor ahead (moving along the path at their current along-path speed) and red lights on the path (standing still
-at the connector's entry). All proposals are integrated together (vectorised over proposals and leaders).
+at the connector's entry). One more proposal brakes to a standstill on the route path (``stop_deceleration_mps2``).
+All proposals are integrated together (vectorised over proposals and leaders).
 """
 
 from __future__ import annotations
@@ -34,8 +36,26 @@ class ProposalConfig:
     time_headway_s: float = 1.5
     min_gap_m: float = 1.0
     acceleration_exponent: float = 4.0
+    #: The ego's current lateral offset blends into the proposal's over the distance the ego covers in this time at
+    #: its current speed, and never over less than ``offset_settle_min_m``: a blend over distance, not time, so that
+    #: a slow or stopping proposal does not crab sideways (its headings, taken from its positions, would point across
+    #: the lane and the tracker would steer it off the road).
     offset_settle_s: float = 3.0
+    offset_settle_min_m: float = 10.0
     corridor_margin_m: float = 0.5
+    #: One more proposal, on the route path itself (offset 0), that brakes to a standstill at this rate [m/s^2]
+    #: (harder where a leader asks for it); None: PDM-Closed's grid alone. PDM-Closed's slowest proposal drives on
+    #: at 20% of the speed limit, so where the agents to yield to are no IDM leaders (oncoming traffic in a left
+    #: turn, a pedestrian about to cross) no proposal waits; this one does (docs/design.md).
+    stop_deceleration_mps2: Optional[float] = 2.0
+    #: Where an agent's forecast (any mode, up to ``yield_horizon_s``) crosses the route path ahead inside the ego's
+    #: corridor, not driving along it (crossing, oncoming, a pedestrian on a crosswalk), one more proposal (on the
+    #: route path, after the stopping one) drives on at ``yield_speed_fraction`` of the limit and stops in front of
+    #: the first such place (the IDM with a standing leader there): the ego waits at the edge of the conflict, not in
+    #: it. The agents that drive along the path are the grid's IDM leaders already. None: no yielding proposal.
+    yield_horizon_s: Optional[float] = 6.0
+    yield_speed_fraction: float = 0.6
+    yield_max_heading_offset_deg: float = 45.0
 
 
 def centerline_proposals(
@@ -47,7 +67,9 @@ def centerline_proposals(
     config: ProposalConfig = ProposalConfig(),
     vehicle: VehicleParameters = PACIFICA,
 ) -> Optional[np.ndarray]:
-    """``(P, steps + 1, 3)`` rear-axle poses (global), index 0 = the ego now; None when there is no route path."""
+    """``(P, steps + 1, 3)`` rear-axle poses (global), index 0 = the ego now; None when there is no route path.
+    The offsets x speed fractions grid in that order, then the stopping proposal (when configured), then the
+    yielding one (when an agent's forecast crosses the path ahead; so ``P`` varies from step to step)."""
     path = scoring_map.route_path
     if path is None:
         return None
@@ -62,6 +84,18 @@ def centerline_proposals(
         limit = config.default_speed_limit_mps
     offsets = np.repeat(np.asarray(config.lateral_offsets_m, dtype=np.float64), len(config.speed_fractions))
     targets = np.tile(np.asarray(config.speed_fractions, dtype=np.float64), len(config.lateral_offsets_m)) * limit
+    stopping = np.zeros(len(offsets), dtype=bool)
+    if config.stop_deceleration_mps2 is not None:
+        offsets, targets = np.append(offsets, 0.0), np.append(targets, 0.0)
+        stopping = np.append(stopping, True)
+    # The yielding proposal (when an agent's forecast crosses the path ahead): on the route path, stopping at the
+    # crossing's edge (a standing leader of its own, below) behind the same leaders as the grid's.
+    yield_m = np.inf
+    if config.yield_horizon_s is not None:
+        yield_m = _yield_arc_m(path, forecasts, s0 + vehicle.front_length_m, dt, config, vehicle)
+    if np.isfinite(yield_m):
+        offsets, targets = np.append(offsets, 0.0), np.append(targets, config.yield_speed_fraction * limit)
+        stopping = np.append(stopping, False)
     p = len(offsets)
 
     # Leaders: agents ahead inside each proposal's corridor, and red lights on the path.
@@ -84,19 +118,25 @@ def centerline_proposals(
         relevant = corridor & ahead[None, :]
         lead_s = np.where(relevant, (s_a - half_length)[None, :], np.inf)
         lead_v = np.where(relevant, np.maximum(along, 0.0)[None, :], 0.0)
+    if np.isfinite(yield_m):
+        column = np.full((p, 1), np.inf)
+        column[-1] = yield_m
+        lead_s = np.concatenate([lead_s, column], axis=1)
+        lead_v = np.concatenate([lead_v, np.zeros((p, 1))], axis=1)
     stops = path.red_light_stops_m[path.red_light_stops_m > front] if len(path.red_light_stops_m) else np.zeros(0)
     if len(stops):
         lead_s = np.concatenate([lead_s, np.repeat(stops[None, :], p, axis=0)], axis=1)
         lead_v = np.concatenate([lead_v, np.zeros((p, len(stops)))], axis=1)
 
-    # The proposal's lateral offset [m, left positive] over time: the ego's offset blends into the proposal's.
-    time = np.arange(steps + 1) * dt
-    x = clamp(time / max(config.offset_settle_s, dt), 0.0, 1.0)
-    blend = 1.0 - (3 * x**2 - 2 * x**3)
-    lateral = offsets[:, None] + (d0 - offsets[:, None]) * blend[None, :]
-    # The IDM's speed is along the proposal itself: an offset d from a path of curvature k is (1 - d k) times as long
-    # as the path (longer outside a turn), so the route-path arc advances by the distance over that; d of each step.
-    step_lateral = (0.5 * (lateral[:, :-1] + lateral[:, 1:])).T  # (steps, P)
+    # The proposal's lateral offset [m, left positive] along its way: the ego's offset d0 blends into the proposal's
+    # with a smoothstep over the first ``settle_m`` of route-path arc. The IDM's speed is along the proposal itself:
+    # an offset d from a path of curvature k is (1 - d k) times as long as the path (longer outside a turn), so the
+    # route-path arc advances by the distance over that.
+    settle_m = max(config.offset_settle_s * speed0, config.offset_settle_min_m)
+
+    def lateral_at(arc_m: np.ndarray) -> np.ndarray:
+        x = clamp((arc_m - s0) / settle_m, 0.0, 1.0)
+        return offsets + (d0 - offsets) * (1.0 - (3 * x**2 - 2 * x**3))
 
     # Everything of the leaders that does not depend on the ego's state, for all steps at once: the nearest leader
     # of a proposal is the one with the smallest position (its gap is position - the proposal's front).
@@ -116,6 +156,8 @@ def centerline_proposals(
     s_hist[0] = s
     for k in range(steps):
         free = 1.0 - (v / speed_scale) ** config.acceleration_exponent
+        if stopping.any():
+            free = np.where(stopping, -config.stop_deceleration_mps2 / a_max, free)
         if lead_s.shape[1]:
             gap = nearest_s[k] - (s + vehicle.front_length_m)
             g = np.maximum(gap, 0.1)
@@ -125,7 +167,7 @@ def centerline_proposals(
             interaction = 0.0
         accel = clamp(a_max * (free - interaction), -config.max_deceleration_mps2, a_max)
         v_next = np.maximum(v + accel * dt, 0.0)
-        stretch = 1.0 - step_lateral[k] * path.curvature(s)
+        stretch = 1.0 - lateral_at(s) * path.curvature(s)
         s = s + 0.5 * (v + v_next) * dt / clamp(stretch, 0.5, 2.0)
         v = v_next
         s_hist[k + 1] = s
@@ -133,7 +175,38 @@ def centerline_proposals(
 
     xy, heading = path.sample(s_hist)
     normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
-    xy = xy + lateral[..., None] * normal
+    xy = xy + lateral_at(s_hist.T).T[..., None] * normal
     xy[:, 0] = ego[:2]
     yaw = headings_from_positions(xy, np.full(p, ego[2]), min_step_m=0.02)
     return np.concatenate([xy, yaw[..., None]], axis=-1)
+
+
+def _yield_arc_m(
+    path, forecasts: AgentForecasts, front_m: float, dt: float, config: ProposalConfig, vehicle: VehicleParameters
+) -> float:
+    """Route-path arc [m] of the first place ahead of the ego's front (``front_m``) that an agent's forecast enters
+    inside the ego's corridor while not driving along the path (its heading more than
+    ``yield_max_heading_offset_deg`` from the path's there), within ``yield_horizon_s``; inf if there is none."""
+    if len(forecasts) == 0:
+        return np.inf
+    steps = min(forecasts.pose.shape[2], int(round(config.yield_horizon_s / dt)) + 1)
+    pose = forecasts.pose[:, :, :steps]  # (A, M, T, 3)
+    s_a, d_a = path.project(pose[..., :2].reshape(-1, 2))
+    _, path_heading = path.sample(s_a)
+    s_a, d_a = s_a.reshape(pose.shape[:3]), d_a.reshape(pose.shape[:3])
+    offset = np.abs(np.angle(np.exp(1j * (pose[..., 2] - path_heading.reshape(pose.shape[:3])))))
+    reach = (
+        vehicle.width_m / 2 + 0.5 * np.hypot(forecasts.size_m[:, 0], forecasts.size_m[:, 1]) + config.corridor_margin_m
+    )
+    conflict = (
+        (np.abs(d_a) < reach[:, None, None])
+        & (offset > np.deg2rad(config.yield_max_heading_offset_deg))
+        & (s_a > front_m)
+        & (s_a < path.length_m)
+        & np.isfinite(s_a)
+    )
+    if not conflict.any():
+        return np.inf
+    half_length = 0.5 * np.hypot(forecasts.size_m[:, 0], forecasts.size_m[:, 1])
+    first = np.where(conflict, s_a - half_length[:, None, None], np.inf).min()
+    return float(max(first, front_m))

@@ -15,14 +15,19 @@ scoring horizon against the agents' forecasts and the map, with nuPlan's definit
 * ``driving_direction_compliance``: movement along the baseline of the lane the ego centre is in, summed over 1 s
   windows; the worst backward movement < 2 m scores 1, < 6 m 0.5, else 0.
 * ``ego_progress``: progress along the route path, ``min(1, max(p, 2) / max(p_best, 2))`` (0 below -2 m) where
-  ``p_best`` is the best progress among the candidates that pass the multiplicative metrics (nuPlan compares with the
-  expert; a planner has no expert, PDM-Closed compares with the best proposal).
+  ``p_best`` is the best progress among the candidates that pass the multiplicative metrics and keep the time-to-
+  collision bound (nuPlan compares with the expert; a planner has no expert; PDM-Closed compares with the best
+  proposal that passes the multipliers, ``progress_reference="multipliers"``).
   ``ego_is_making_progress``: ratio >= 0.2.
 * ``time_to_collision_within_bound``: nuPlan's constant-velocity projection of the ego and of the agents ahead (or not
   behind, when the ego is between lanes or in an intersection) at every state; a collision within 0.95 s scores 0.
+  With ``ttc_margin_s`` (the planner's, 0 in nuPlan's metrics) the bound is 0.95 s + the margin wherever a candidate
+  that passes the multipliers keeps it.
 * ``speed_limit_compliance``: ``max(0, 1 - sum(overspeed) dt / (2.23 m/s * duration))``.
-* ``ego_is_comfortable``: nuPlan's six bounds on Savitzky-Golay filtered signals (scipy, nuPlan's windows). As in
-  nuPlan's simulation the lateral acceleration is the rear-axle one, which the kinematic bicycle keeps at 0.
+* ``ego_is_comfortable``: nuPlan's six bounds on Savitzky-Golay filtered signals (scipy, nuPlan's windows), over the
+  executed history's last ``comfort_history_s`` followed by the rollout when the history is given (nuPlan judges the
+  driven series). As in nuPlan's simulation the lateral acceleration is the rear-axle one, which the kinematic
+  bicycle keeps at 0.
 
 With ``weighted`` forecasts an agent has several modes: the collision and TTC metrics become expectations over its
 modes (agents independent): ``prod_a (1 - P_a)`` where ``P_a`` is the probability of the at-fault collision (or TTC
@@ -44,7 +49,7 @@ from scipy.signal import savgol_filter
 
 from nuplan_te_planner.angles import principal_value
 from nuplan_te_planner.control import PACIFICA, Rollout, VehicleParameters
-from nuplan_te_planner.scene import AgentType
+from nuplan_te_planner.scene import AgentType, EgoHistory
 from nuplan_te_planner.scoring.forecasts import AgentForecasts
 from nuplan_te_planner.scoring.geometry import box_corners, polygons_overlap, relative_angle, segment_as_polygon
 from nuplan_te_planner.scoring.scene_map import ScoringMap
@@ -58,6 +63,11 @@ MULTIPLICATIVE_METRICS = (
 )
 WEIGHTED_METRICS = ("ego_progress", "time_to_collision_within_bound", "speed_limit_compliance", "ego_is_comfortable")
 METRICS = MULTIPLICATIVE_METRICS + WEIGHTED_METRICS
+#: Executed steps before now that ``ego_is_comfortable`` still judges: half of nuPlan's longest filter window (15
+#: samples), the past samples whose filtered values the rollout still changes.
+COMFORT_JUDGED_HISTORY_STEPS = 7
+#: The choices of :attr:`ScorerConfig.progress_reference`.
+PROGRESS_REFERENCES = ("multipliers", "multipliers_and_ttc")
 #: The timed groups of :meth:`CandidateScorer.score`: the ego's lane / connector membership (shared by the others),
 #: collisions (with red-light boxes), drivable area, driving direction and speed limit, TTC, comfort, progress.
 METRIC_GROUPS = tuple(
@@ -100,8 +110,25 @@ class ScorerConfig:
     #: connectors (nuPlan credits progress along the expert route only); False: the projection of its last pose on
     #: the route path, wherever it went (PDM-Closed's measure, whose proposals follow the route anyway).
     progress_on_route_only: bool = False
+    #: Which candidates set the reference of ``ego_progress`` when none is given: ``"multipliers"``, the best
+    #: progress among those that pass the collision, drivable-area and driving-direction multipliers (PDM-Closed);
+    #: ``"multipliers_and_ttc"``, among those that also keep the time-to-collision bound (the ``"multipliers"`` set
+    #: when none does). With ``"multipliers"`` a candidate that rushes in front of an agent sets the yardstick, and
+    #: a yielding candidate, whose progress is then below ``making_progress_ratio`` of it, is multiplied by 0:
+    #: the planner gives up yielding and cuts in (Synth14 turns and crossings, docs/design.md).
+    progress_reference: str = "multipliers_and_ttc"
     ttc_bound_s: float = 0.95
+    #: Seconds added to ``ttc_bound_s`` where any candidate that passes the multipliers keeps the longer bound (the
+    #: planner's margin; 0 in nuPlan's metrics). The executed path lags a candidate's open-loop rollout (each step
+    #: replans from the state reached), so a gap that a rollout clears by a hair is missed when driven; where no
+    #: candidate keeps the margin, nuPlan's bound decides, so the margin never leaves the planner without a choice.
+    ttc_margin_s: float = 0.0
     ttc_step_s: float = 0.1
+    #: Seconds of the ego's executed history put in front of each rollout for ``ego_is_comfortable`` (0: the
+    #: rollout alone). nuPlan filters and bounds the driven series as a whole, so a rollout that brakes right after
+    #: an executed acceleration breaks the jerk bound there although, on its own, it starts smoothly. The signals are
+    #: filtered over history + rollout and judged from :data:`COMFORT_JUDGED_HISTORY_STEPS` before now on.
+    comfort_history_s: float = 1.5
     ttc_stopped_speed_mps: float = 5e-3
     max_overspeed_mps: float = 2.23
     comfort: ComfortBounds = field(default_factory=ComfortBounds)
@@ -118,6 +145,10 @@ class ScorerConfig:
             raise ValueError(f"weights must name exactly {WEIGHTED_METRICS}, got {names}")
         if any(w < 0 for _, w in self.weights) or sum(w for _, w in self.weights) <= 0:
             raise ValueError("weights must be non-negative and not all zero")
+        if self.progress_reference not in PROGRESS_REFERENCES:
+            raise ValueError(
+                f"progress_reference must be one of {PROGRESS_REFERENCES}, got {self.progress_reference!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -133,6 +164,10 @@ class CandidateScores:
     total: np.ndarray
     progress_m: np.ndarray
     time_to_at_fault_collision_s: np.ndarray
+    #: every time-to-collision violation as index arrays ``(candidate, step, agent, mode)`` (step 0 = now)
+    ttc_events: Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] = field(
+        default_factory=lambda: tuple(np.zeros(0, dtype=np.int64) for _ in range(4))
+    )
 
     def table(self) -> Dict[str, list]:
         out = {name: self.metrics[name].round(4).tolist() for name in METRICS}
@@ -181,6 +216,7 @@ class CandidateScorer:
         scoring_map: ScoringMap,
         reference_progress_m: Optional[float] = None,
         timings_ms: Optional[Dict[str, float]] = None,
+        history: Optional[EgoHistory] = None,
     ) -> CandidateScores:
         """Score every candidate of ``rollout``.
 
@@ -188,6 +224,8 @@ class CandidateScorer:
             run); by default the best progress among the candidates that pass the multipliers.
         :param timings_ms: when given, the wall time [ms] of each metric group is added under the keys of
             :data:`METRIC_GROUPS`.
+        :param history: the ego's executed states up to now (its last state is the rollouts' first): the last
+            ``comfort_history_s`` of it go in front of each rollout for ``ego_is_comfortable``; None: the rollout alone.
         """
         cfg = self.config
         dt = float(rollout.time_s[1] - rollout.time_s[0])
@@ -213,18 +251,25 @@ class CandidateScorer:
         with timed(timings_ms, "metrics.lanes"):
             direction, speed_limit = self._lane_metrics(rollout, center, areas, scoring_map, dt)
         with timed(timings_ms, "metrics.ttc"):
-            ttc = self._ttc(rollout, center, corners, forecasts, areas, fault_events, center_gap2, dt)
+            ttc, ttc_margin, ttc_events = self._ttc(
+                rollout, center, corners, forecasts, areas, fault_events, center_gap2, dt
+            )
         with timed(timings_ms, "metrics.comfort"):
-            comfort = self._comfort(rollout, dt)
+            comfort = self._comfort(rollout, dt, history)
         with timed(timings_ms, "metrics.progress"):
             progress_m = self._progress(center, heading, scoring_map, areas["center_in"])
 
         collision_total = collision * np.where(np.isfinite(red), 0.0, 1.0)
         safe = (collision_total >= 1.0) & (drivable >= 1.0) & (direction >= 1.0)
+        if cfg.ttc_margin_s > 0 and (safe & (ttc_margin >= 1.0)).any():
+            ttc = ttc_margin
         if reference_progress_m is not None:
             reference = float(reference_progress_m)
         else:
-            reference = progress_m[safe].max() if safe.any() else progress_m.max()
+            yardstick = safe
+            if cfg.progress_reference == "multipliers_and_ttc" and (safe & (ttc >= 1.0)).any():
+                yardstick = safe & (ttc >= 1.0)
+            reference = progress_m[yardstick].max() if yardstick.any() else progress_m.max()
         threshold = cfg.progress_threshold_m
         ratio = np.minimum(1.0, np.maximum(progress_m, threshold) / max(reference, threshold))
         ratio = np.where(progress_m < -threshold, 0.0, ratio)
@@ -245,7 +290,7 @@ class CandidateScorer:
         multiplier = np.prod([metrics[name] for name in MULTIPLICATIVE_METRICS], axis=0)
         total = multiplier * weighted
         time_to_fault = np.minimum(fault_time, red) if c else fault_time
-        return CandidateScores(metrics, total, progress_m, time_to_fault)
+        return CandidateScores(metrics, total, progress_m, time_to_fault, ttc_events)
 
     def progress_m(self, pose: np.ndarray, scoring_map: ScoringMap) -> np.ndarray:
         """Progress [m] along the route path of rear-axle pose sequences ``(C, T, 3)`` (their box centres)."""
@@ -456,14 +501,18 @@ class CandidateScorer:
     # ---------------------------------------------------------------------------------------------------- TTC
     def _ttc(
         self, rollout, center, corners, forecasts: AgentForecasts, areas, first_collision, center_gap2, dt
-    ) -> np.ndarray:
+    ) -> Tuple[np.ndarray, np.ndarray, Tuple[np.ndarray, ...]]:
+        """The TTC score ``(C,)`` with nuPlan's bound and with the margin added, and the violations of nuPlan's bound
+        as index arrays (candidate, step, agent, mode)."""
         cfg = self.config
         c, t1 = center.shape[:2]
         a, m = len(forecasts), forecasts.pose.shape[1]
+        events = tuple(np.zeros(0, dtype=np.int64) for _ in range(4))
         if a == 0 or c == 0:
-            return np.ones(c)
-        taus = np.arange(1, int(np.ceil(cfg.ttc_bound_s / cfg.ttc_step_s))) * cfg.ttc_step_s
-        taus = taus[taus < cfg.ttc_bound_s]
+            return np.ones(c), np.ones(c), events
+        longest = cfg.ttc_bound_s + max(cfg.ttc_margin_s, 0.0)
+        taus = np.arange(1, int(np.ceil(longest / cfg.ttc_step_s))) * cfg.ttc_step_s
+        taus = taus[taus < longest]
         ego_speed = np.abs(rollout.speed_mps)
         agent_pose = np.transpose(forecasts.pose[:, :, :t1], (2, 0, 1, 3))  # (T+1, A, M, 3)
         agent_speed = np.transpose(forecasts.speed_mps[:, :, :t1], (2, 0, 1))
@@ -475,7 +524,8 @@ class CandidateScorer:
         moving = ego_speed >= cfg.ttc_stopped_speed_mps
         not_collided = np.arange(t1)[None, :, None, None] < first_collision[:, None]  # (C, T+1, A, M)
         ci, ti, ai, mi = np.nonzero((center_gap2 <= bound**2) & moving[:, :, None, None] & not_collided)
-        violation = np.zeros((c, a, m), dtype=bool)
+        violation = np.zeros((c, a, m), dtype=bool)  # within nuPlan's bound
+        violation_margin = np.zeros((c, a, m), dtype=bool)  # within the bound plus the margin
         if len(ci) and len(taus):
             angle = relative_angle(rollout.pose[ci, ti], agent_pose[ti, ai, mi, :2])
             ahead = angle < np.deg2rad(cfg.agent_ahead_angle_deg)
@@ -505,24 +555,63 @@ class CandidateScorer:
                     corners[ci[ni], ti[ni]] + tau * ego_velocity[ni][:, None, :],
                     agent_box + tau * agent_velocity[ni][:, None, :],
                 )
-                violation[ci[ni][hit], ai[ni][hit], mi[ni][hit]] = True
-        p = np.minimum(1.0, (violation * forecasts.mode_weights()[None]).sum(-1))  # (C, A)
-        return np.prod(1.0 - p, axis=1)
+                violation_margin[ci[ni][hit], ai[ni][hit], mi[ni][hit]] = True
+                within = hit & (taus[ki] < cfg.ttc_bound_s)
+                violation[ci[ni][within], ai[ni][within], mi[ni][within]] = True
+                events = (ci[ni][within], ti[ni][within], ai[ni][within], mi[ni][within])
+        weights = forecasts.mode_weights()[None]
+        p = np.minimum(1.0, (violation * weights).sum(-1))  # (C, A)
+        p_margin = np.minimum(1.0, (violation_margin * weights).sum(-1))
+        return np.prod(1.0 - p, axis=1), np.prod(1.0 - p_margin, axis=1), events
 
     # ------------------------------------------------------------------------------------------------ comfort
-    def _comfort(self, rollout: Rollout, dt: float) -> np.ndarray:
-        bounds = self.config.comfort
+    def _comfort(self, rollout: Rollout, dt: float, history: Optional[EgoHistory] = None) -> np.ndarray:
         d = self.vehicle.rear_axle_to_center_m
         lon = rollout.acceleration_mps2 + d * (rollout.yaw_rate_rps**2 + rollout.yaw_acceleration_rps2)
-        lat = np.zeros_like(lon)  # nuPlan's rear-axle lateral acceleration is 0 for the kinematic bicycle
-        lon_f = _savgol(lon, 8, 2)
-        lat_f = _savgol(lat, 8, 2)
-        magnitude_f = _savgol(np.hypot(lon, lat), 8, 2)
-        jerk = _savgol(magnitude_f, 15, 2, deriv=1, delta=dt)
-        lon_jerk = _savgol(lon_f, 15, 2, deriv=1, delta=dt)
         heading = np.unwrap(rollout.pose[..., 2], axis=-1)
-        yaw_rate = _savgol(heading, 5, 2, deriv=1, delta=dt)
-        yaw_accel = _savgol(heading, 5, 3, deriv=2, delta=dt)
+        past_lon, past_heading = self._comfort_history(history, dt)
+        judged_from = 0
+        if len(past_lon):
+            c = lon.shape[0]
+            lon = np.concatenate([np.broadcast_to(past_lon, (c, len(past_lon))), lon], axis=-1)
+            # the executed headings relative to now, continued by each rollout's
+            heading = np.concatenate(
+                [np.broadcast_to(past_heading, (c, len(past_heading))) + heading[:, :1], heading], -1
+            )
+            judged_from = max(0, len(past_lon) - COMFORT_JUDGED_HISTORY_STEPS)
+        return self._comfortable(lon, heading, dt, judged_from)
+
+    def _comfort_history(self, history: Optional[EgoHistory], dt: float) -> Tuple[np.ndarray, np.ndarray]:
+        """The executed longitudinal centre acceleration [m/s^2] and unwrapped heading relative to now [rad] of the last
+        ``comfort_history_s`` before now (now excluded), on the rollouts' step; empty without a usable history (one
+        whose step is not ``dt`` or that holds non-finite values)."""
+        steps = int(round(self.config.comfort_history_s / dt))
+        empty = (np.zeros(0), np.zeros(0))
+        if history is None or steps <= 0 or len(history.time_s) < 3:
+            return empty
+        time_s = history.time_s[-(steps + 1) :]
+        if not np.allclose(np.diff(time_s), dt, atol=1e-3):
+            return empty
+        heading = np.unwrap(history.pose[-len(time_s) :, 2])
+        accel = history.acceleration_body[-len(time_s) :, 0]
+        if not (np.isfinite(heading).all() and np.isfinite(accel).all()):
+            return empty
+        yaw_rate = np.gradient(heading, dt)
+        yaw_accel = np.gradient(yaw_rate, dt)
+        lon = accel + self.vehicle.rear_axle_to_center_m * (yaw_rate**2 + yaw_accel)
+        return lon[:-1], heading[:-1] - heading[-1]
+
+    def _comfortable(self, lon: np.ndarray, heading: np.ndarray, dt: float, judged_from: int) -> np.ndarray:
+        """nuPlan's comfort bounds on the filtered ``(C, N)`` signals, judged from sample ``judged_from`` on."""
+        bounds = self.config.comfort
+        lat = np.zeros_like(lon)  # nuPlan's rear-axle lateral acceleration is 0 for the kinematic bicycle
+        lon_f = _savgol(lon, 8, 2)[:, judged_from:]
+        lat_f = _savgol(lat, 8, 2)[:, judged_from:]
+        magnitude_f = _savgol(np.hypot(lon, lat), 8, 2)
+        jerk = _savgol(magnitude_f, 15, 2, deriv=1, delta=dt)[:, judged_from:]
+        lon_jerk = _savgol(_savgol(lon, 8, 2), 15, 2, deriv=1, delta=dt)[:, judged_from:]
+        yaw_rate = _savgol(heading, 5, 2, deriv=1, delta=dt)[:, judged_from:]
+        yaw_accel = _savgol(heading, 5, 3, deriv=2, delta=dt)[:, judged_from:]
         ok = (
             (lon_f >= bounds.min_lon_accel_mps2).all(-1)
             & (lon_f <= bounds.max_lon_accel_mps2).all(-1)
