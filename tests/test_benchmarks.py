@@ -99,3 +99,19 @@ def test_revision_ab_times_a_revision_against_the_working_tree_on_the_same_input
         assert calls >= 1, name  # the working tree's planner made these calls on the Synth14 steps
         assert 0.0 <= difference < float("inf"), name  # both versions ran on the same inputs
         assert revision_ms > 0 and tree_ms > 0, name
+
+
+def test_the_yielding_benchmark_compares_with_pdm_closeds_grid_and_rules():
+    from nuplan_te_planner.benchmarks.yielding_ab import without_additions
+    from nuplan_te_planner.planner import SHIPPED_CHECKPOINT_OPTIONS, PlannerConfig
+    from nuplan_te_planner.scoring import ProposalConfig, ScorerConfig
+
+    config = PlannerConfig(**SHIPPED_CHECKPOINT_OPTIONS)
+    base = without_additions(config)
+    pdm_scorer = ScorerConfig(progress_reference="multipliers")
+    assert (base.scorer.ttc_margin_s, base.scorer.comfort_history_s) == (0.0, 0.0)
+    assert base.scorer.progress_reference == pdm_scorer.progress_reference
+    assert base.proposals.stop_deceleration_mps2 is None and base.proposals.yield_horizon_s is None
+    assert base.proposals.speed_fractions == ProposalConfig().speed_fractions
+    assert config.scorer.ttc_margin_s > 0 and config.proposals.stop_deceleration_mps2 is not None
+    assert base.thresholds == config.thresholds and base.candidate_sources == config.candidate_sources
