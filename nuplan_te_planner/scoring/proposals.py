@@ -5,8 +5,9 @@ sideways by an offset (the ego's current offset blends into it over the distance
 the current speed, at least ``offset_settle_min_m``), with its speed given by the
 Intelligent Driver Model towards ``fraction x speed limit``. The IDM's leaders are the agents inside the proposal's
 corridor ahead (moving along the path at their current along-path speed) and red lights on the path (standing still
-at the connector's entry). One more proposal brakes to a standstill on the route path (``stop_deceleration_mps2``).
-All proposals are integrated together (vectorised over proposals and leaders).
+at the connector's entry). One more proposal brakes to a standstill on the route path (``stop_deceleration_mps2``),
+and where an agent's forecast crosses the path ahead another stops short of the crossing (``yield_*``). All
+proposals are integrated together (vectorised over proposals and leaders).
 """
 
 from __future__ import annotations
@@ -16,11 +17,12 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.arrays import clamp
 from nuplan_te_planner.control import PACIFICA, VehicleParameters
 from nuplan_te_planner.scene import Scene
 from nuplan_te_planner.scoring.forecasts import AgentForecasts, headings_from_positions
-from nuplan_te_planner.scoring.scene_map import ScoringMap
+from nuplan_te_planner.scoring.scene_map import ReferencePath, ScoringMap
 
 
 @dataclass(frozen=True)
@@ -154,10 +156,11 @@ def centerline_proposals(
     v = np.full(p, speed0)
     s_hist = np.empty((steps + 1, p))
     s_hist[0] = s
+    braking_free = -config.stop_deceleration_mps2 / a_max if stopping.any() else None
     for k in range(steps):
         free = 1.0 - (v / speed_scale) ** config.acceleration_exponent
-        if stopping.any():
-            free = np.where(stopping, -config.stop_deceleration_mps2 / a_max, free)
+        if braking_free is not None:
+            free = np.where(stopping, braking_free, free)
         if lead_s.shape[1]:
             gap = nearest_s[k] - (s + vehicle.front_length_m)
             g = np.maximum(gap, 0.1)
@@ -182,7 +185,12 @@ def centerline_proposals(
 
 
 def _yield_arc_m(
-    path, forecasts: AgentForecasts, front_m: float, dt: float, config: ProposalConfig, vehicle: VehicleParameters
+    path: ReferencePath,
+    forecasts: AgentForecasts,
+    front_m: float,
+    dt: float,
+    config: ProposalConfig,
+    vehicle: VehicleParameters,
 ) -> float:
     """Route-path arc [m] of the first place ahead of the ego's front (``front_m``) that an agent's forecast enters
     inside the ego's corridor while not driving along the path (its heading more than
@@ -194,7 +202,7 @@ def _yield_arc_m(
     s_a, d_a = path.project(pose[..., :2].reshape(-1, 2))
     _, path_heading = path.sample(s_a)
     s_a, d_a = s_a.reshape(pose.shape[:3]), d_a.reshape(pose.shape[:3])
-    offset = np.abs(np.angle(np.exp(1j * (pose[..., 2] - path_heading.reshape(pose.shape[:3])))))
+    offset = np.abs(wrap_angle(pose[..., 2] - path_heading.reshape(pose.shape[:3])))
     reach = (
         vehicle.width_m / 2 + 0.5 * np.hypot(forecasts.size_m[:, 0], forecasts.size_m[:, 1]) + config.corridor_margin_m
     )
