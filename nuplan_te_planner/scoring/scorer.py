@@ -605,11 +605,12 @@ class CandidateScorer:
         """nuPlan's comfort bounds on the filtered ``(C, N)`` signals, judged from sample ``judged_from`` on."""
         bounds = self.config.comfort
         lat = np.zeros_like(lon)  # nuPlan's rear-axle lateral acceleration is 0 for the kinematic bicycle
-        lon_f = _savgol(lon, 8, 2)[:, judged_from:]
+        lon_filtered = _savgol(lon, 8, 2)
+        lon_f = lon_filtered[:, judged_from:]
         lat_f = _savgol(lat, 8, 2)[:, judged_from:]
         magnitude_f = _savgol(np.hypot(lon, lat), 8, 2)
         jerk = _savgol(magnitude_f, 15, 2, deriv=1, delta=dt)[:, judged_from:]
-        lon_jerk = _savgol(_savgol(lon, 8, 2), 15, 2, deriv=1, delta=dt)[:, judged_from:]
+        lon_jerk = _savgol(lon_filtered, 15, 2, deriv=1, delta=dt)[:, judged_from:]
         yaw_rate = _savgol(heading, 5, 2, deriv=1, delta=dt)[:, judged_from:]
         yaw_accel = _savgol(heading, 5, 3, deriv=2, delta=dt)[:, judged_from:]
         ok = (
