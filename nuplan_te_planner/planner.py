@@ -62,6 +62,7 @@ from nuplan_te_planner.scoring import (
     constant_velocity_forecasts,
     model_forecasts,
 )
+from nuplan_te_planner.scoring.crossings import CrossingConfig, with_crossing_hypotheses
 from nuplan_te_planner.scoring.forecasts import headings_from_positions
 from nuplan_te_planner.scoring.scorer import METRIC_GROUPS
 from nuplan_te_planner.timing import timed
@@ -118,6 +119,8 @@ class PlannerConfig:
         this time and the planner head's plan after it. None (default): the winner throughout. At least the LQR
         tracker's look-ahead (1 s), so that the reference the tracker steers towards is the winner's.
     :param device: torch device of the model.
+    :param crossings: with hedged forecasts, the hypothesis that a pedestrian standing at a crosswalk on the route,
+        facing it, steps out (:mod:`nuplan_te_planner.scoring.crossings`); None: no such hypothesis.
     :param scorer: the candidates' metrics: nuPlan's, with the planner's margin on the time-to-collision bound
         (:data:`PLANNER_SCORER`).
     """
@@ -138,6 +141,7 @@ class PlannerConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     scorer: ScorerConfig = field(default_factory=lambda: PLANNER_SCORER)
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
+    crossings: Optional[CrossingConfig] = field(default_factory=CrossingConfig)
     map: MapConfig = field(default_factory=MapConfig)
     lqr: LQRConfig = field(default_factory=LQRConfig)
     bicycle: BicycleConfig = field(default_factory=BicycleConfig)
@@ -361,11 +365,16 @@ class TEPlanner:
                 )
             else:
                 forecasts = constant_velocity_forecasts(scene, forecast_steps, cfg.dt_s)
-        report.forecast_tokens, report.forecast_pose = forecasts.track_tokens, forecasts.pose
         with timed(timings, "map"):
             scoring_map = self.scoring_maps.get(scene, cfg.map)
         for message in scoring_map.warnings:
             self._note(report, message)
+        if cfg.crossings is not None and scoring_map.route_path is not None:
+            with timed(timings, "forecasts"):
+                forecasts = with_crossing_hypotheses(
+                    scene, forecasts, scoring_map.route_path, cfg.dt_s, cfg.crossings, cfg.vehicle
+                )
+        report.forecast_tokens, report.forecast_pose = forecasts.track_tokens, forecasts.pose
 
         with timed(timings, "candidates"):
             candidates, sources, prior, plan_pose = self._candidates(scene, outputs, forecasts, scoring_map, steps)

@@ -11,6 +11,7 @@ te_gameformer_test14_hard_reactive:
   entropy_normalization: step         # step (paper, eq. 10) | displacement | final (section 4.4.2 ablation)
   candidate_sources: [ego_modes, planner_plan, centerline]
   forecast_mode: most_likely          # most_likely | weighted | constant_velocity | hedged
+  crossing_hypotheses: true           # hedged forecasts: a pedestrian waiting at a crosswalk on the route, facing it, may step out (false: no such hypothesis)
   hybrid_horizon_s: null              # e.g. 2.0: PDM-Hybrid's output, winner to 2 s then the learned plan
   device: cpu                         # or cuda
   torch_threads: null                 # intra-op threads; null keeps torch's default

@@ -2,8 +2,8 @@
 
 Times the Synth14 preset's planner step against the same planner with the 2026-12-19 additions switched off (the
 stopping and yielding proposals, the TTC margin, comfort over the executed history, the progress yardstick that
-keeps the TTC bound), interleaved on the same scenes in one process (the shipped checkpoint, one torch thread as in
-nuPlan's workers), so that the host's drift hits both alike::
+keeps the TTC bound) and the crossing pedestrians' hypothesis (2026-12-20), interleaved on the same scenes in one
+process (the shipped checkpoint, one torch thread as in nuPlan's workers), so that the host's drift hits both alike::
 
     python -m nuplan_te_planner.benchmarks.yielding_ab --rounds 3
 """
@@ -28,10 +28,11 @@ SCENE_STEPS = (20, 60, 100)
 
 
 def without_additions(config: PlannerConfig) -> PlannerConfig:
-    """``config`` with PDM-Closed's proposal grid and scorer rules (the 2026-12-19 additions off)."""
+    """``config`` with PDM-Closed's proposal grid and scorer rules (the 2026-12-19 additions and the crossing
+    pedestrians' hypothesis of 2026-12-20 off)."""
     scorer = replace(config.scorer, progress_reference="multipliers", ttc_margin_s=0.0, comfort_history_s=0.0)
     proposals = replace(config.proposals, stop_deceleration_mps2=None, yield_horizon_s=None)
-    return replace(config, scorer=scorer, proposals=proposals)
+    return replace(config, scorer=scorer, proposals=proposals, crossings=None)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -47,6 +47,7 @@ from nuplan_te_planner.devkit.scene_builder import SceneBuilder  # noqa: E402
 from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT, resolve_checkpoint  # noqa: E402
 from nuplan_te_planner.planner import PlannedTrajectory, PlannerConfig, PlanReport, TEPlanner, straight_stop  # noqa: E402
 from nuplan_te_planner.route import RouteRepair  # noqa: E402
+from nuplan_te_planner.scoring.crossings import CrossingConfig  # noqa: E402
 from nuplan_te_planner.step_process import (  # noqa: E402
     STEP_PROCESS_MODES,
     PlannerSpec,
@@ -135,6 +136,8 @@ class TEGameFormerPlanner(AbstractPlanner):
         ``single_machine_thread_pool``, a gRPC server's threads), where the other threads' Python would otherwise
         hold up every torch and numpy call of the step; in-process on the main thread (``sequential``,
         ``ray_distributed``). ``always`` / ``never`` force it. Same trajectories either way.
+    :param crossing_hypotheses: with hedged forecasts, a pedestrian standing at a crosswalk on the route, facing it,
+        is also thought to step out (:mod:`nuplan_te_planner.scoring.crossings`; default True).
     """
 
     requires_scenario: bool = False
@@ -159,6 +162,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         progress_on_route_only: bool = False,
         float32_states: bool = True,
         step_process: str = "auto",
+        crossing_hypotheses: bool = True,
     ) -> None:
         if step_process not in STEP_PROCESS_MODES:
             raise ValueError(f"step_process must be one of {STEP_PROCESS_MODES}, got {step_process!r}")
@@ -174,6 +178,7 @@ class TEGameFormerPlanner(AbstractPlanner):
             hybrid_horizon_s=None if hybrid_horizon_s is None else float(hybrid_horizon_s),
             device=str(device),
             vehicle=vehicle_from_devkit(get_pacifica_parameters()),
+            crossings=(base.crossings or CrossingConfig()) if crossing_hypotheses else None,
         )
         self.checkpoint_path = checkpoint_path
         self.torch_threads = torch_threads
