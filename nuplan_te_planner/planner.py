@@ -64,6 +64,7 @@ from nuplan_te_planner.scoring import (
 )
 from nuplan_te_planner.scoring.crossings import CrossingConfig, with_crossing_hypotheses
 from nuplan_te_planner.scoring.forecasts import headings_from_positions
+from nuplan_te_planner.scoring.pulling_away import PullingAwayConfig, with_pulling_away_hypotheses
 from nuplan_te_planner.scoring.scorer import METRIC_GROUPS
 from nuplan_te_planner.timing import timed
 
@@ -96,7 +97,7 @@ SCORE_TIE_TOLERANCE = 1e-9
 
 #: The planner's scorer: nuPlan's metrics, with 0.55 s of margin on the 0.95 s time-to-collision bound wherever a
 #: candidate keeps it (1.5 s in all; see :attr:`ScorerConfig.ttc_margin_s` and docs/design.md).
-PLANNER_SCORER = ScorerConfig(ttc_margin_s=0.55)
+PLANNER_SCORER = ScorerConfig(ttc_margin_s=0.55, ttc_graded_when_none_keeps=True)
 
 
 @dataclass(frozen=True)
@@ -121,8 +122,15 @@ class PlannerConfig:
     :param device: torch device of the model.
     :param crossings: with hedged forecasts, the hypothesis that a pedestrian standing at a crosswalk on the route,
         facing it, steps out (:mod:`nuplan_te_planner.scoring.crossings`); None: no such hypothesis.
+    :param pulling_away: with hedged forecasts, the hypothesis that a vehicle or cyclist that is accelerating keeps
+        accelerating (:mod:`nuplan_te_planner.scoring.pulling_away`); None: no such hypothesis.
     :param scorer: the candidates' metrics: nuPlan's, with the planner's margin on the time-to-collision bound
         (:data:`PLANNER_SCORER`).
+    :param comfort_from_simulation_start: put in front of each rollout, for ``ego_is_comfortable``, only the
+        history the simulation drove (``Scene.iteration`` steps, at most ``scorer.comfort_history_s``): nuPlan's
+        comfort metric judges the driven series from the simulation's first state, filter edge included, and never
+        sees the log before it (at the first steps, a rollout that turns the logged braking into an acceleration at
+        once breaks the jerk bound there). False: the last ``comfort_history_s`` of the history, log or driven.
     """
 
     thresholds: Optional[Tuple[float, ...]] = (30.0, 28.0)
@@ -142,6 +150,8 @@ class PlannerConfig:
     scorer: ScorerConfig = field(default_factory=lambda: PLANNER_SCORER)
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
     crossings: Optional[CrossingConfig] = field(default_factory=CrossingConfig)
+    pulling_away: Optional[PullingAwayConfig] = field(default_factory=PullingAwayConfig)
+    comfort_from_simulation_start: bool = True
     map: MapConfig = field(default_factory=MapConfig)
     lqr: LQRConfig = field(default_factory=LQRConfig)
     bicycle: BicycleConfig = field(default_factory=BicycleConfig)
@@ -374,6 +384,9 @@ class TEPlanner:
                 forecasts = with_crossing_hypotheses(
                     scene, forecasts, scoring_map.route_path, cfg.dt_s, cfg.crossings, cfg.vehicle
                 )
+        if cfg.pulling_away is not None:
+            with timed(timings, "forecasts"):
+                forecasts = with_pulling_away_hypotheses(scene, forecasts, cfg.dt_s, cfg.pulling_away)
         report.forecast_tokens, report.forecast_pose = forecasts.track_tokens, forecasts.pose
 
         with timed(timings, "candidates"):
@@ -487,7 +500,10 @@ class TEPlanner:
         with timed(report.timings_ms, "rollouts"):
             rollout = simulate_tracking(poses, ego_state, scoring_steps, cfg.lqr, cfg.bicycle, cfg.vehicle)
         with timed(report.timings_ms, "metrics"):
-            scores = self.scorer.score(rollout, forecasts, scoring_map, timings_ms=report.timings_ms, history=scene.ego)
+            driven = max(int(scene.iteration), 0) if cfg.comfort_from_simulation_start else None
+            scores = self.scorer.score(
+                rollout, forecasts, scoring_map, timings_ms=report.timings_ms, history=scene.ego, driven_steps=driven
+            )
         total = np.where(finite, np.nan_to_num(scores.total, nan=0.0), -1.0)
         report.scores = scores
         # the best total, ties (to SCORE_TIE_TOLERANCE: rounding noise, e.g. of UTM-scale coordinates) broken by the

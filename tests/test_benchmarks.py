@@ -114,5 +114,7 @@ def test_the_yielding_benchmark_compares_with_pdm_closeds_grid_and_rules():
     assert base.proposals.stop_deceleration_mps2 is None and base.proposals.yield_horizon_s is None
     assert base.proposals.speed_fractions == ProposalConfig().speed_fractions
     assert base.crossings is None and config.crossings is not None
+    assert base.pulling_away is None and config.pulling_away is not None
+    assert not base.scorer.ttc_graded_when_none_keeps and config.scorer.ttc_graded_when_none_keeps
     assert config.scorer.ttc_margin_s > 0 and config.proposals.stop_deceleration_mps2 is not None
     assert base.thresholds == config.thresholds and base.candidate_sources == config.candidate_sources

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -207,7 +209,6 @@ def test_model_forecasts_never_roll_a_vehicle_back_but_let_a_pedestrian_walk_bac
 
 
 def test_map_cache_shares_geometry_between_steps_with_the_same_map_and_rebuilds_on_any_change():
-    import dataclasses
 
     from nuplan_te_planner.scoring import ScoringMapCache
 
@@ -319,3 +320,57 @@ def test_the_ttc_margin_prefers_the_candidate_that_keeps_it_and_never_leaves_the
     assert score(scene, [gentle, firmer]).metrics["time_to_collision_within_bound"].tolist() == [1.0, 1.0]
     assert score(scene, [gentle, firmer], config=margin).metrics["time_to_collision_within_bound"].tolist() == [0, 1]
     assert score(scene, [gentle], config=margin).metrics["time_to_collision_within_bound"].tolist() == [1.0]
+
+
+def test_where_no_candidate_keeps_the_ttc_bound_the_graded_score_prefers_the_later_violation():
+    """A standing car beside the lane, 4 m to the right, whose forecast gives it a speed towards the lane: its
+    constant-velocity projection reaches the ego's lane, its box never does. From 10 m/s every candidate breaks the
+    bound on the way past it (nuPlan's metric: 0 for all); graded, the harder a candidate brakes, the later it breaks
+    it and the higher it scores. Where one candidate keeps the bound nuPlan's 0 / 1 stays."""
+    graded = ScorerConfig(ttc_graded_when_none_keeps=True)
+    candidates = [profile(10.0), profile(10.0, accel=-1.0), profile(10.0, accel=-2.0)]
+    scene = make_scene(ego_speed_mps=10.0, agents=[AgentSpec(30.0, -4.0, np.pi / 2, 0.0)])
+    forecasts = constant_velocity_forecasts(scene, 40, DT)
+    forecasts = dataclasses.replace(forecasts, speed_mps=np.full_like(forecasts.speed_mps, 3.5))
+    plain = score(scene, candidates, forecasts)
+    assert plain.metrics["no_ego_at_fault_collisions"].tolist() == [1.0, 1.0, 1.0]
+    assert plain.metrics["time_to_collision_within_bound"].tolist() == [0.0, 0.0, 0.0]
+    ttc = score(scene, candidates, forecasts, config=graded).metrics["time_to_collision_within_bound"]
+    assert 0.0 < ttc[0] < ttc[1] < ttc[2] < 1.0
+    first_state = np.full(3, 41)
+    events = plain.ttc_events
+    np.minimum.at(first_state, events[0], events[1])
+    np.testing.assert_allclose(ttc, first_state / 41.0)
+
+    farther = make_scene(ego_speed_mps=10.0, agents=[AgentSpec(35.0, -4.0, np.pi / 2, 0.0)])
+    forecasts = constant_velocity_forecasts(farther, 40, DT)
+    forecasts = dataclasses.replace(forecasts, speed_mps=np.full_like(forecasts.speed_mps, 3.5))
+    kept = score(farther, candidates, forecasts, config=graded).metrics["time_to_collision_within_bound"]
+    assert kept.tolist() == [0.0, 0.0, 1.0]
+
+
+def test_comfort_at_the_simulations_first_step_judges_the_rollout_from_its_start_as_nuplan_does():
+    """nuPlan's comfort metric filters the driven series from the simulation's first state: the log before it is
+    never part of it. A rollout that turns the logged braking (-1.5 m/s^2) into an acceleration at 3 m/s^3 breaks
+    the jerk bound at the series' edge when it is driven from the first step (``driven_steps=0``); with the logged
+    braking in front of it (any history, or once a few steps are driven) the filters see no edge and it passes."""
+    from nuplan_te_planner.control import Rollout
+
+    scene = make_scene(ego_speed_mps=8.0)
+    t = np.arange(41) * DT
+    acceleration = np.minimum(-1.5 + 3.0 * t, 1.0)
+    speed = 8.0 + np.concatenate([[0.0], np.cumsum(acceleration[:-1] * DT)])
+    pose = np.zeros((1, 41, 3))
+    pose[0, :, 0] = np.concatenate([[0.0], np.cumsum(speed[:-1] * DT)])
+    zeros = np.zeros((1, 41))
+    rollout = Rollout(t, pose, speed[None], acceleration[None], zeros, zeros, zeros)
+    history = dataclasses.replace(scene.ego, acceleration_body=np.tile([-1.5, 0.0], (len(scene.ego.time_s), 1)))
+    forecasts = constant_velocity_forecasts(scene, 40, DT)
+    scorer = CandidateScorer()
+
+    def comfortable(driven_steps):
+        scores = scorer.score(rollout, forecasts, ScoringMap(scene), history=history, driven_steps=driven_steps)
+        return float(scores.metrics["ego_is_comfortable"][0])
+
+    assert comfortable(0) == 0.0
+    assert comfortable(None) == comfortable(5) == comfortable(15) == 1.0

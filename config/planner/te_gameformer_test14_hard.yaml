@@ -12,6 +12,7 @@ te_gameformer_test14_hard:
   candidate_sources: [ego_modes, planner_plan, centerline]
   forecast_mode: most_likely          # most_likely | weighted | constant_velocity | hedged
   crossing_hypotheses: true           # hedged forecasts: a pedestrian waiting at a crosswalk on the route, facing it, may step out (false: no such hypothesis)
+  pulling_away_hypotheses: true       # hedged forecasts: a vehicle or cyclist that is accelerating may keep accelerating (false: no such hypothesis)
   hybrid_horizon_s: null              # e.g. 2.0: PDM-Hybrid's output, winner to 2 s then the learned plan
   device: cpu                         # or cuda
   torch_threads: null                 # intra-op threads; null keeps torch's default

@@ -28,11 +28,17 @@ SCENE_STEPS = (20, 60, 100)
 
 
 def without_additions(config: PlannerConfig) -> PlannerConfig:
-    """``config`` with PDM-Closed's proposal grid and scorer rules (the 2026-12-19 additions and the crossing
-    pedestrians' hypothesis of 2026-12-20 off)."""
-    scorer = replace(config.scorer, progress_reference="multipliers", ttc_margin_s=0.0, comfort_history_s=0.0)
+    """``config`` with PDM-Closed's proposal grid and scorer rules (the 2026-12-19 additions, and the crossing
+    pedestrians' and pulling-away hypotheses and the graded TTC of 2026-12-20, off)."""
+    scorer = replace(
+        config.scorer,
+        progress_reference="multipliers",
+        ttc_margin_s=0.0,
+        comfort_history_s=0.0,
+        ttc_graded_when_none_keeps=False,
+    )
     proposals = replace(config.proposals, stop_deceleration_mps2=None, yield_horizon_s=None)
-    return replace(config, scorer=scorer, proposals=proposals, crossings=None)
+    return replace(config, scorer=scorer, proposals=proposals, crossings=None, pulling_away=None)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -48,6 +48,7 @@ from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT, resolve_check
 from nuplan_te_planner.planner import PlannedTrajectory, PlannerConfig, PlanReport, TEPlanner, straight_stop  # noqa: E402
 from nuplan_te_planner.route import RouteRepair  # noqa: E402
 from nuplan_te_planner.scoring.crossings import CrossingConfig  # noqa: E402
+from nuplan_te_planner.scoring.pulling_away import PullingAwayConfig  # noqa: E402
 from nuplan_te_planner.step_process import (  # noqa: E402
     STEP_PROCESS_MODES,
     PlannerSpec,
@@ -138,6 +139,8 @@ class TEGameFormerPlanner(AbstractPlanner):
         ``ray_distributed``). ``always`` / ``never`` force it. Same trajectories either way.
     :param crossing_hypotheses: with hedged forecasts, a pedestrian standing at a crosswalk on the route, facing it,
         is also thought to step out (:mod:`nuplan_te_planner.scoring.crossings`; default True).
+    :param pulling_away_hypotheses: with hedged forecasts, a vehicle or cyclist that is accelerating is also thought
+        to keep accelerating (:mod:`nuplan_te_planner.scoring.pulling_away`; default True).
     """
 
     requires_scenario: bool = False
@@ -163,6 +166,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         float32_states: bool = True,
         step_process: str = "auto",
         crossing_hypotheses: bool = True,
+        pulling_away_hypotheses: bool = True,
     ) -> None:
         if step_process not in STEP_PROCESS_MODES:
             raise ValueError(f"step_process must be one of {STEP_PROCESS_MODES}, got {step_process!r}")
@@ -179,6 +183,7 @@ class TEGameFormerPlanner(AbstractPlanner):
             device=str(device),
             vehicle=vehicle_from_devkit(get_pacifica_parameters()),
             crossings=(base.crossings or CrossingConfig()) if crossing_hypotheses else None,
+            pulling_away=(base.pulling_away or PullingAwayConfig()) if pulling_away_hypotheses else None,
         )
         self.checkpoint_path = checkpoint_path
         self.torch_threads = torch_threads

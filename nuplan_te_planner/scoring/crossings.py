@@ -26,7 +26,7 @@ A pedestrian gets the hypothesis when all of these hold (vectorised over pedestr
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import shapely
@@ -34,7 +34,7 @@ import shapely
 from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.control import PACIFICA, VehicleParameters
 from nuplan_te_planner.scene import AgentType, Scene, TrafficLightStatus
-from nuplan_te_planner.scoring.forecasts import AgentForecasts
+from nuplan_te_planner.scoring.forecasts import AgentForecasts, with_hypothesis_mode
 from nuplan_te_planner.scoring.scene_map import ReferencePath
 
 
@@ -163,17 +163,4 @@ def with_crossing_hypotheses(
     walk_xy = now[:, None, :2] + config.walking_speed_mps * t[None, :, None] * unit[:, None, :]
     walk = np.concatenate([walk_xy, np.repeat(direction[:, None, None], len(t), axis=1)], -1)
 
-    best = np.argmax(forecasts.probability, axis=1)
-    every = np.arange(len(forecasts))
-    extra_pose = forecasts.pose[every, best][:, None].copy()  # (A, 1, T + 1, 3)
-    extra_speed = forecasts.speed_mps[every, best][:, None].copy()
-    extra_pose[rows, 0] = walk
-    extra_speed[rows, 0] = config.walking_speed_mps
-    extra_speed[rows, 0, 0] = forecasts.speed_mps[rows, 0, 0]
-    probability = np.concatenate([forecasts.probability, np.zeros((len(forecasts), 1))], axis=1)
-    return replace(
-        forecasts,
-        pose=np.concatenate([forecasts.pose, extra_pose], axis=1),
-        speed_mps=np.concatenate([forecasts.speed_mps, extra_speed], axis=1),
-        probability=probability,
-    )
+    return with_hypothesis_mode(forecasts, rows, walk, np.full(walk.shape[:2], config.walking_speed_mps))

@@ -17,7 +17,7 @@ reverses (:func:`without_reversing`): a step of its predicted path that points b
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional, Tuple
 
 import numpy as np
@@ -215,4 +215,26 @@ def model_forecasts(
     from_model[slots] = True
     return AgentForecasts(
         base.track_tokens, base.agent_type, base.size_m, pose, speeds, probability, from_model, mode == "hedged"
+    )
+
+
+def with_hypothesis_mode(
+    forecasts: AgentForecasts, rows: np.ndarray, pose: np.ndarray, speed_mps: np.ndarray
+) -> AgentForecasts:
+    """``forecasts`` (worst case) with one more mode: ``pose`` ``(E, T + 1, 3)`` and ``speed_mps`` ``(E, T + 1)`` for
+    the agents at ``rows``, each other agent's most probable mode repeated (which changes nothing worst case); the
+    new mode's probability is 0 (a hypothesis ranks below every predicted mode). The agents' current speed stays."""
+    best = np.argmax(forecasts.probability, axis=1)
+    every = np.arange(len(forecasts))
+    extra_pose = forecasts.pose[every, best][:, None].copy()  # (A, 1, T + 1, 3)
+    extra_speed = forecasts.speed_mps[every, best][:, None].copy()
+    extra_pose[rows, 0] = pose
+    extra_speed[rows, 0] = speed_mps
+    extra_speed[rows, 0, 0] = forecasts.speed_mps[rows, 0, 0]
+    probability = np.concatenate([forecasts.probability, np.zeros((len(forecasts), 1))], axis=1)
+    return replace(
+        forecasts,
+        pose=np.concatenate([forecasts.pose, extra_pose], axis=1),
+        speed_mps=np.concatenate([forecasts.speed_mps, extra_speed], axis=1),
+        probability=probability,
     )

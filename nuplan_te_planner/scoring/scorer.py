@@ -22,7 +22,8 @@ scoring horizon against the agents' forecasts and the map, with nuPlan's definit
 * ``time_to_collision_within_bound``: nuPlan's constant-velocity projection of the ego and of the agents ahead (or not
   behind, when the ego is between lanes or in an intersection) at every state; a collision within 0.95 s scores 0.
   With ``ttc_margin_s`` (the planner's, 0 in nuPlan's metrics) the bound is 0.95 s + the margin wherever a candidate
-  that passes the multipliers keeps it.
+  that passes the multipliers keeps it; with ``ttc_graded_when_none_keeps`` (the planner's), where none keeps even
+  nuPlan's bound, a candidate scores the fraction of its rollout before its first violation.
 * ``speed_limit_compliance``: ``max(0, 1 - sum(overspeed) dt / (2.23 m/s * duration))``.
 * ``ego_is_comfortable``: nuPlan's six bounds on Savitzky-Golay filtered signals (scipy, nuPlan's windows), over the
   executed history's last ``comfort_history_s`` followed by the rollout when the history is given (nuPlan judges the
@@ -123,6 +124,12 @@ class ScorerConfig:
     #: replans from the state reached), so a gap that a rollout clears by a hair is missed when driven; where no
     #: candidate keeps the margin, nuPlan's bound decides, so the margin never leaves the planner without a choice.
     ttc_margin_s: float = 0.0
+    #: Where no candidate that passes the multipliers keeps nuPlan's bound, grade ``time_to_collision_within_bound``
+    #: by how late in its rollout a candidate first breaks it (``first violating state / states``; 1 where it never
+    #: does) instead of 0 for all (False: nuPlan's metric, 0 or 1). With 0 for all, progress alone decides, and an
+    #: ego that is braking for a pedestrian stepping out gives up braking and drives into the bound; the grade keeps
+    #: the candidate that puts the violation furthest off (the planner's scorer sets it; docs/design.md).
+    ttc_graded_when_none_keeps: bool = False
     ttc_step_s: float = 0.1
     #: Seconds of the ego's executed history put in front of each rollout for ``ego_is_comfortable`` (0: the
     #: rollout alone). nuPlan filters and bounds the driven series as a whole, so a rollout that brakes right after
@@ -202,6 +209,14 @@ def _center_gap2(center: np.ndarray, forecasts: AgentForecasts) -> np.ndarray:
     return dx * dx + dy * dy
 
 
+def _first_violation_fraction(events: Tuple[np.ndarray, ...], candidates: int, states: int) -> np.ndarray:
+    """``(C,)``: each candidate's first rollout state that breaks the time-to-collision bound, as a fraction of the
+    rollout's ``states`` (1 where none does), from the violation events (candidate, step, agent, mode)."""
+    first = np.full(candidates, states, dtype=np.int64)
+    np.minimum.at(first, events[0], events[1])
+    return first / float(states)
+
+
 class CandidateScorer:
     """Scores rollouts with nuPlan's metrics; see the module docstring."""
 
@@ -217,6 +232,7 @@ class CandidateScorer:
         reference_progress_m: Optional[float] = None,
         timings_ms: Optional[Dict[str, float]] = None,
         history: Optional[EgoHistory] = None,
+        driven_steps: Optional[int] = None,
     ) -> CandidateScores:
         """Score every candidate of ``rollout``.
 
@@ -226,6 +242,9 @@ class CandidateScorer:
             :data:`METRIC_GROUPS`.
         :param history: the ego's executed states up to now (its last state is the rollouts' first): the last
             ``comfort_history_s`` of it go in front of each rollout for ``ego_is_comfortable``; None: the rollout alone.
+        :param driven_steps: how many of ``history``'s steps before now the simulation drove (``Scene.iteration``);
+            only those go in front of the rollouts: nuPlan's comfort metric judges the driven series from the
+            simulation's first state, with its filters' edge there, never the log before it. None: any of them.
         """
         cfg = self.config
         dt = float(rollout.time_s[1] - rollout.time_s[0])
@@ -255,7 +274,7 @@ class CandidateScorer:
                 rollout, center, corners, forecasts, areas, fault_events, center_gap2, dt
             )
         with timed(timings_ms, "metrics.comfort"):
-            comfort = self._comfort(rollout, dt, history)
+            comfort = self._comfort(rollout, dt, history, driven_steps)
         with timed(timings_ms, "metrics.progress"):
             progress_m = self._progress(center, heading, scoring_map, areas["center_in"])
 
@@ -263,6 +282,8 @@ class CandidateScorer:
         safe = (collision_total >= 1.0) & (drivable >= 1.0) & (direction >= 1.0)
         if cfg.ttc_margin_s > 0 and (safe & (ttc_margin >= 1.0)).any():
             ttc = ttc_margin
+        elif cfg.ttc_graded_when_none_keeps and safe.any() and not (safe & (ttc >= 1.0)).any():
+            ttc = np.maximum(ttc, _first_violation_fraction(ttc_events, c, pose.shape[1]))
         if reference_progress_m is not None:
             reference = float(reference_progress_m)
         else:
@@ -565,11 +586,13 @@ class CandidateScorer:
         return np.prod(1.0 - p, axis=1), np.prod(1.0 - p_margin, axis=1), events
 
     # ------------------------------------------------------------------------------------------------ comfort
-    def _comfort(self, rollout: Rollout, dt: float, history: Optional[EgoHistory] = None) -> np.ndarray:
+    def _comfort(
+        self, rollout: Rollout, dt: float, history: Optional[EgoHistory] = None, driven_steps: Optional[int] = None
+    ) -> np.ndarray:
         d = self.vehicle.rear_axle_to_center_m
         lon = rollout.acceleration_mps2 + d * (rollout.yaw_rate_rps**2 + rollout.yaw_acceleration_rps2)
         heading = np.unwrap(rollout.pose[..., 2], axis=-1)
-        past_lon, past_heading = self._comfort_history(history, dt)
+        past_lon, past_heading = self._comfort_history(history, dt, driven_steps)
         judged_from = 0
         if len(past_lon):
             c = lon.shape[0]
@@ -581,11 +604,15 @@ class CandidateScorer:
             judged_from = max(0, len(past_lon) - COMFORT_JUDGED_HISTORY_STEPS)
         return self._comfortable(lon, heading, dt, judged_from)
 
-    def _comfort_history(self, history: Optional[EgoHistory], dt: float) -> Tuple[np.ndarray, np.ndarray]:
+    def _comfort_history(
+        self, history: Optional[EgoHistory], dt: float, driven_steps: Optional[int] = None
+    ) -> Tuple[np.ndarray, np.ndarray]:
         """The executed longitudinal centre acceleration [m/s^2] and unwrapped heading relative to now [rad] of the last
         ``comfort_history_s`` before now (now excluded), on the rollouts' step; empty without a usable history (one
         whose step is not ``dt`` or that holds non-finite values)."""
         steps = int(round(self.config.comfort_history_s / dt))
+        if driven_steps is not None:
+            steps = min(steps, int(driven_steps))
         empty = (np.zeros(0), np.zeros(0))
         if history is None or steps <= 0 or len(history.time_s) < 3:
             return empty
