@@ -5,10 +5,10 @@ speed it has now, keeps it creeping (1 m/s: 4 m in 4 s), and a model that has le
 so the ego takes the gap in front of it and, one step later, finds the car there (Synth14 tuning seed 33 of
 ``starting_left_turn``: the cross traffic pulls away from its stop line at 1.5 m/s^2 while the ego turns left
 behind the oncoming car; from then on every candidate collides, the ego stops in its path and is hit).
-:func:`with_pulling_away_hypotheses` gives each vehicle (or cyclist) whose speed rose by at least
-``min_acceleration_mps2`` over the last ``window_s`` one more mode: straight on along its heading, keeping that
-acceleration (at most ``max_acceleration_mps2``) up to ``max_speed_mps``. The hedged forecasts are taken worst case,
-so a candidate must be safe against it as well as against the model's mode and constant velocity.
+:func:`with_pulling_away_hypotheses` gives each vehicle (or cyclist) slower than ``max_start_speed_mps`` whose speed
+rose by at least ``min_acceleration_mps2`` over the last ``window_s`` one more mode: straight on along its heading,
+keeping that acceleration (at most ``max_acceleration_mps2``) up to ``max_speed_mps``. The hedged forecasts are
+taken worst case, so a candidate must be safe against it as well as against the model's mode and constant velocity.
 """
 
 from __future__ import annotations
@@ -29,10 +29,15 @@ class PullingAwayConfig:
     window_s: float = 0.5
     min_acceleration_mps2: float = 0.5
     max_acceleration_mps2: float = 2.5
+    #: Only agents slower than this now: pulling away from a standstill or a crawl. At speed a tracked velocity's
+    #: noise reads as accelerations of several m/s^2 (recorded nuScenes tracks: 3-8 m/s^2 at 8-11 m/s); with a
+    #: hypothesis for every such agent the ego ran into an at-fault collision in nuScenes scene-0553 (68.75 -> 0).
+    max_start_speed_mps: float = 5.0
     max_speed_mps: float = 15.0
 
     def __post_init__(self) -> None:
-        for name in ("window_s", "min_acceleration_mps2", "max_acceleration_mps2", "max_speed_mps"):
+        names = ("window_s", "min_acceleration_mps2", "max_acceleration_mps2", "max_start_speed_mps", "max_speed_mps")
+        for name in names:
             if not getattr(self, name) > 0:
                 raise ValueError(f"PullingAwayConfig.{name} must be positive, got {getattr(self, name)}")
 
@@ -73,7 +78,7 @@ def with_pulling_away_hypotheses(
     acceleration = observed_acceleration_mps2(scene, forecasts.track_tokens, config.window_s)
     speed_now = forecasts.speed_mps[:, 0, 0]
     pulling = drives & np.isfinite(acceleration) & (acceleration >= config.min_acceleration_mps2)
-    pulling &= speed_now < config.max_speed_mps
+    pulling &= speed_now < min(config.max_start_speed_mps, config.max_speed_mps)
     if not pulling.any():
         return forecasts
     rows = np.flatnonzero(pulling)
