@@ -48,15 +48,18 @@ def observed_acceleration_mps2(scene: Scene, tokens, window_s: float) -> np.ndar
     agents = scene.agents
     out = np.full(len(tokens), np.nan)
     time_s = scene.ego.time_s
-    if len(time_s) < 2 or len(tokens) == 0:
+    if len(time_s) < 2 or len(tokens) == 0 or len(agents) == 0:
         return out
     back = int(np.searchsorted(time_s, time_s[-1] - window_s + 1e-6)) - 1
     if back < 0:
         return out
     span = float(time_s[-1] - time_s[back])
-    index = {token: i for i, token in enumerate(agents.track_tokens)}
-    rows = np.array([index.get(token, -1) for token in tokens], dtype=np.int64)
-    known = rows >= 0
+    names = np.asarray(agents.track_tokens, dtype=str)
+    wanted = np.asarray(tokens, dtype=str)
+    order = np.argsort(names)
+    at = np.minimum(np.searchsorted(names, wanted, sorter=order), len(names) - 1)
+    rows = order[at]
+    known = names[rows] == wanted
     columns = rows[known]
     observed = agents.observed[-1, columns] & agents.observed[back, columns]
     speed_now = np.linalg.norm(agents.velocity[-1, columns], axis=-1)
