@@ -386,7 +386,9 @@ class TEPlanner:
                 )
         if cfg.pulling_away is not None:
             with timed(timings, "forecasts"):
-                forecasts = with_pulling_away_hypotheses(scene, forecasts, cfg.dt_s, cfg.pulling_away)
+                forecasts = with_pulling_away_hypotheses(
+                    scene, forecasts, cfg.dt_s, cfg.pulling_away, scoring_map, cfg.vehicle
+                )
         report.forecast_tokens, report.forecast_pose = forecasts.track_tokens, forecasts.pose
 
         with timed(timings, "candidates"):

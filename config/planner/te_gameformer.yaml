@@ -13,6 +13,7 @@ te_gameformer:
   forecast_mode: most_likely          # most_likely | weighted | constant_velocity | hedged
   crossing_hypotheses: true           # hedged forecasts: a pedestrian waiting at a crosswalk on the route, facing it, may step out (false: no such hypothesis)
   pulling_away_hypotheses: true       # hedged forecasts: a vehicle or cyclist that is accelerating may keep accelerating (false: no such hypothesis)
+  junction_entry_hypotheses: true     # with those: a vehicle standing at a junction entry across the route may pull away (false: only accelerating ones)
   hybrid_horizon_s: null              # e.g. 2.0: PDM-Hybrid's output, winner to 2 s then the learned plan
   device: cpu                         # or cuda
   torch_threads: null                 # intra-op threads; null keeps torch's default

@@ -48,7 +48,7 @@ from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT, resolve_check
 from nuplan_te_planner.planner import PlannedTrajectory, PlannerConfig, PlanReport, TEPlanner, straight_stop  # noqa: E402
 from nuplan_te_planner.route import RouteRepair  # noqa: E402
 from nuplan_te_planner.scoring.crossings import CrossingConfig  # noqa: E402
-from nuplan_te_planner.scoring.pulling_away import PullingAwayConfig  # noqa: E402
+from nuplan_te_planner.scoring.pulling_away import JunctionEntryConfig, PullingAwayConfig  # noqa: E402
 from nuplan_te_planner.step_process import (  # noqa: E402
     STEP_PROCESS_MODES,
     PlannerSpec,
@@ -106,6 +106,16 @@ def to_ego_states(
     ]
 
 
+def _pulling_away(
+    base: Optional[PullingAwayConfig], pulling_away: bool, junction_entry: bool
+) -> Optional[PullingAwayConfig]:
+    """The planner's pulling-away hypotheses from the two keywords (the base config's settings where it has them)."""
+    if not pulling_away:
+        return None
+    config = base or PullingAwayConfig()
+    return replace(config, junction_entry=(config.junction_entry or JunctionEntryConfig()) if junction_entry else None)
+
+
 class TEGameFormerPlanner(AbstractPlanner):
     """GameFormer + Trajectory Entropy gate + PDM-style scorer, for nuPlan's closed- and open-loop simulations.
 
@@ -141,6 +151,9 @@ class TEGameFormerPlanner(AbstractPlanner):
         is also thought to step out (:mod:`nuplan_te_planner.scoring.crossings`; default True).
     :param pulling_away_hypotheses: with hedged forecasts, a vehicle or cyclist that is accelerating is also thought
         to keep accelerating (:mod:`nuplan_te_planner.scoring.pulling_away`; default True).
+    :param junction_entry_hypotheses: with the pulling-away hypotheses, a vehicle or cyclist standing at a junction
+        entry whose straight-on line crosses the route inside the junction ahead is also thought to pull away
+        (:class:`~nuplan_te_planner.scoring.pulling_away.JunctionEntryConfig`; default True).
     """
 
     requires_scenario: bool = False
@@ -167,6 +180,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         step_process: str = "auto",
         crossing_hypotheses: bool = True,
         pulling_away_hypotheses: bool = True,
+        junction_entry_hypotheses: bool = True,
     ) -> None:
         if step_process not in STEP_PROCESS_MODES:
             raise ValueError(f"step_process must be one of {STEP_PROCESS_MODES}, got {step_process!r}")
@@ -183,7 +197,7 @@ class TEGameFormerPlanner(AbstractPlanner):
             device=str(device),
             vehicle=vehicle_from_devkit(get_pacifica_parameters()),
             crossings=(base.crossings or CrossingConfig()) if crossing_hypotheses else None,
-            pulling_away=(base.pulling_away or PullingAwayConfig()) if pulling_away_hypotheses else None,
+            pulling_away=_pulling_away(base.pulling_away, pulling_away_hypotheses, junction_entry_hypotheses),
         )
         self.checkpoint_path = checkpoint_path
         self.torch_threads = torch_threads

@@ -69,15 +69,15 @@ def stopping_distance_m(speed_mps: float, deceleration_mps2: float, time_to_coll
     return (speed**2 - slow**2) / (2.0 * deceleration_mps2) + slow * time_to_collision_s
 
 
-def ego_has_waited(scene: Scene, config: CrossingConfig) -> bool:
-    """Whether the ego has stood still (speed below ``ego_standing_speed_mps``) for at least ``ego_waited_s`` of its
-    history (0.1 s steps or whatever the history's are)."""
+def ego_has_waited(scene: Scene, standing_speed_mps: float, waited_s: float) -> bool:
+    """Whether the ego has stood still (speed below ``standing_speed_mps``) for at least ``waited_s`` of its history
+    (0.1 s steps or whatever the history's are)."""
     ego = scene.ego
     if len(ego.time_s) < 2:
         return False
-    standing = np.abs(ego.velocity_body[:, 0]) < config.ego_standing_speed_mps
+    standing = np.abs(ego.velocity_body[:, 0]) < standing_speed_mps
     dt = np.diff(ego.time_s)
-    return float(np.sum(dt[standing[1:]])) >= config.ego_waited_s - 1e-9
+    return float(np.sum(dt[standing[1:]])) >= waited_s - 1e-9
 
 
 def crossing_pedestrians(
@@ -90,7 +90,9 @@ def crossing_pedestrians(
     """``(A,)`` bool: the forecast rows that get the stepping-out hypothesis (the module's rules)."""
     eligible = np.zeros(len(forecasts), dtype=bool)
     crosswalks = scene.map.crosswalks
-    if len(forecasts) == 0 or len(crosswalks) == 0 or ego_has_waited(scene, config):
+    if len(forecasts) == 0 or len(crosswalks) == 0 or ego_has_waited(
+        scene, config.ego_standing_speed_mps, config.ego_waited_s
+    ):
         return eligible
     now = forecasts.pose[:, 0, 0]  # (A, 3)
     candidate = (forecasts.agent_type == AgentType.PEDESTRIAN) & (
