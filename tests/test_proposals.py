@@ -90,13 +90,50 @@ def test_proposals_at_the_speed_limit_keep_it_around_the_turn(scenario, ego_offs
     scene = scene_at(scenario, (xy[0], xy[1], heading[0]), limit)
     scoring_map = ScoringMap(scene)
     forecasts = constant_velocity_forecasts(scene, STEPS, DT)
-    config = ProposalConfig()
+    config = ProposalConfig(max_lateral_acceleration_mps2=None)  # PDM-Closed's: no slowing for the curve
     proposals = centerline_proposals(scene, scoring_map, forecasts, STEPS, DT, config)
     at_limit = np.flatnonzero(np.tile(np.asarray(config.speed_fractions), len(config.lateral_offsets_m)) == 1.0)
     step_m = np.linalg.norm(np.diff(proposals[at_limit, :, :2], axis=1), axis=-1)  # (offsets, STEPS)
     # the lateral blend into the proposal's offset adds at most ~1 m/s across; the rest is along the proposal
     np.testing.assert_allclose(step_m / DT, limit, rtol=0.03)
     assert np.abs(np.diff(step_m, axis=1)).max() / DT < 0.1 * limit
+
+
+def lateral_acceleration_on_path(path, proposals: np.ndarray) -> np.ndarray:
+    """``(P, STEPS)`` speed^2 x the route path's curvature (heading change over 4 m) where each proposal is."""
+    speed = np.linalg.norm(np.diff(proposals[:, :, :2], axis=1), axis=-1) / DT
+    s, _ = path.project(proposals[:, 1:, :2].reshape(-1, 2))
+    s = s.reshape(speed.shape)
+    _, ahead = path.sample(s + 2.0)
+    _, behind = path.sample(s - 2.0)
+    return speed**2 * np.abs(ahead - behind) / 4.0
+
+
+@pytest.mark.parametrize("start_y, speed_mps", [(-30.0, 8.0), (-20.0, 8.0), (-10.0, 6.0)])
+def test_proposals_slow_down_for_the_turn(scenario, start_y, speed_mps):
+    """At 8 m/s into a junction turn of about 10 m radius the tracker swings a metre wide, off the road (Synth14
+    tuning seeds 61 and 95 of starting_left_turn): the proposals' desired speed is capped on the curve (3 m/s^2
+    laterally, braking at 1 m/s^2 from where it is ahead). The IDM follows the cap softly: about 4 m/s^2 at the
+    sharpest point against 7.4-11.5 for PDM-Closed's grid."""
+    scene = scene_at(scenario, (-115.1, start_y, np.pi / 2), speed_mps)
+    scoring_map = ScoringMap(scene)
+    forecasts = constant_velocity_forecasts(scene, STEPS, DT)
+    config = ProposalConfig()
+    grid = len(config.lateral_offsets_m) * len(config.speed_fractions)
+    capped = centerline_proposals(scene, scoring_map, forecasts, STEPS, DT, config)[:grid]
+    free = centerline_proposals(
+        scene, scoring_map, forecasts, STEPS, DT, replace(config, max_lateral_acceleration_mps2=None)
+    )[:grid]
+    lateral_capped = lateral_acceleration_on_path(scoring_map.route_path, capped).max(axis=1)
+    lateral_free = lateral_acceleration_on_path(scoring_map.route_path, free).max(axis=1)
+    assert lateral_capped.max() < 4.5 and lateral_free.max() > 7.0
+    # the slow proposals are under the cap anyway: unchanged
+    slow = np.flatnonzero(np.tile(np.asarray(config.speed_fractions), len(config.lateral_offsets_m)) <= 0.2)
+    np.testing.assert_allclose(capped[slow], free[slow])
+    # it brakes for the curve no harder than the IDM's comfortable deceleration
+    speed = np.linalg.norm(np.diff(capped[:, :, :2], axis=1), axis=-1) / DT
+    fast = np.flatnonzero(np.tile(np.asarray(config.speed_fractions), len(config.lateral_offsets_m)) >= 0.8)
+    assert (np.diff(speed[fast], axis=1) / DT).min() > -config.comfortable_deceleration_mps2
 
 
 def test_one_proposal_brakes_to_a_standstill_where_the_others_drive_on(scenario):
@@ -159,3 +196,18 @@ def test_a_yielding_proposal_stops_short_of_where_an_agent_will_cross(scenario):
     assert centerline_proposals(scene, scoring_map, nobody, steps, DT, config).shape[0] == grid
     along = centerline_proposals(scene, scoring_map, walker(np.pi / 2), steps, DT, config)
     assert along.shape[0] == grid
+
+
+def test_the_left_turn_at_speed_stays_on_the_road_in_closed_loop():
+    """Synth14 tuning seed 61 of starting_left_turn (no one to yield to): without the curve cap the ego entered the
+    turn at 8 m/s, swung 1.3 m wide, every candidate left the drivable area, and the stopping fallback braked it
+    off the road (NR-CLS 0: drivable area and comfort)."""
+    from nuplan_te_planner.planner import SHIPPED_CHECKPOINT_OPTIONS, PlannerConfig
+    from nuplan_te_planner.runner import metrics
+    from nuplan_te_planner.runner.planners import TEPlannerAdapter
+    from nuplan_te_planner.runner.simulation import run
+
+    planner = TEPlannerAdapter.build(None, PlannerConfig(**SHIPPED_CHECKPOINT_OPTIONS))
+    result = metrics.evaluate(run(generate("starting_left_turn", 61), planner, "closed_loop_nonreactive_agents"))
+    assert result.metrics["drivable_area_compliance"] == 1.0
+    assert result.metrics["ego_is_comfortable"] == 1.0

@@ -73,7 +73,12 @@ class IDMFollower(RunnerPlanner):
 
     def __init__(self, map_config: Optional[MapConfig] = None) -> None:
         self.map_config = map_config or MapConfig()
-        self.proposals = ProposalConfig(lateral_offsets_m=(0.0,), speed_fractions=(1.0,), stop_deceleration_mps2=None)
+        self.proposals = ProposalConfig(
+            lateral_offsets_m=(0.0,),
+            speed_fractions=(1.0,),
+            stop_deceleration_mps2=None,
+            max_lateral_acceleration_mps2=None,
+        )
 
     def plan(self, scene: Scene, step: int) -> PlannedTrajectory:
         scoring_map = ScoringMap(scene, self.map_config)

@@ -58,6 +58,14 @@ class ProposalConfig:
     yield_horizon_s: Optional[float] = 6.0
     yield_speed_fraction: float = 0.6
     yield_max_heading_offset_deg: float = 45.0
+    #: Every proposal's desired speed is capped where the route path curves: at most this lateral acceleration
+    #: [m/s^2] on the curve, reached by braking at ``curve_deceleration_mps2`` from where the curve is still ahead
+    #: (curvature measured as the heading change over ``curve_window_m``). PDM-Closed has no such cap and drives a
+    #: junction turn at the speed limit's fraction; at 8 m/s on a 10 m radius the tracker swings 1 m wide and off
+    #: the road (docs/design.md). None: no cap.
+    max_lateral_acceleration_mps2: Optional[float] = 3.0
+    curve_deceleration_mps2: float = 0.5
+    curve_window_m: float = 4.0
 
 
 def centerline_proposals(
@@ -150,6 +158,7 @@ def centerline_proposals(
         has_leader = np.isfinite(nearest_s)
 
     speed_scale = np.maximum(targets, 0.1)
+    curve_cap = _curve_speed_cap(path, s0, max(limit, speed0) * steps * dt + 10.0, config)
     a_max, b = config.max_acceleration_mps2, config.comfortable_deceleration_mps2
     braking_scale = 2.0 * np.sqrt(a_max * b)
     s = np.full(p, s0)
@@ -158,7 +167,8 @@ def centerline_proposals(
     s_hist[0] = s
     braking_free = -config.stop_deceleration_mps2 / a_max if stopping.any() else None
     for k in range(steps):
-        free = 1.0 - (v / speed_scale) ** config.acceleration_exponent
+        scale = speed_scale if curve_cap is None else np.minimum(speed_scale, np.maximum(curve_cap(s), 0.1))
+        free = 1.0 - (v / scale) ** config.acceleration_exponent
         if braking_free is not None:
             free = np.where(stopping, braking_free, free)
         if lead_s.shape[1]:
@@ -182,6 +192,28 @@ def centerline_proposals(
     xy[:, 0] = ego[:2]
     yaw = headings_from_positions(xy, np.full(p, ego[2]), min_step_m=0.02)
     return np.concatenate([xy, yaw[..., None]], axis=-1)
+
+
+def _curve_speed_cap(path: ReferencePath, s0: float, reach_m: float, config: ProposalConfig):
+    """The speed cap [m/s] of the route path's curves as a function of route-path arc ``s`` (vectorised), over the
+    ``reach_m`` ahead of ``s0``; None without a cap (not configured, or no curve there). At each place the cap is
+    the lowest over the curves ahead of ``sqrt(a_lat / curvature)``, raised by what braking at
+    ``curve_deceleration_mps2`` over the distance to them allows."""
+    if config.max_lateral_acceleration_mps2 is None:
+        return None
+    arc = s0 + np.arange(0.0, reach_m + 1.0, 1.0)  # 1 m grid
+    half = 0.5 * config.curve_window_m
+    _, behind = path.sample(arc - half)
+    _, ahead = path.sample(arc + half)
+    curvature = np.abs(ahead - behind) / config.curve_window_m  # the headings are unwrapped along the path
+    curve_speed = np.sqrt(config.max_lateral_acceleration_mps2 / np.maximum(curvature, 1e-9))
+    if not np.isfinite(curve_speed).any() or curve_speed.min() > 1e3:
+        return None
+    # cap_i = min_j>=i sqrt(v_j^2 + 2 b (s_j - s_i)): a suffix minimum of v_j^2 + 2 b s_j, less 2 b s_i
+    reach_sq = np.minimum(curve_speed, 1e3) ** 2 + 2.0 * config.curve_deceleration_mps2 * (arc - s0)
+    suffix = np.minimum.accumulate(reach_sq[::-1])[::-1]
+    cap = np.sqrt(np.maximum(suffix - 2.0 * config.curve_deceleration_mps2 * (arc - s0), 0.0))
+    return lambda s: np.interp(s, arc, cap)
 
 
 def _yield_arc_m(
