@@ -11,7 +11,8 @@ that is meant to change what the planner does (not speed work) is recorded anew 
 the route path's first lane and the proposals' geometry at junction turns (2026-12-18) were, and so were the
 scorer's progress yardstick, TTC margin and comfort over the executed history and the stopping, yielding and
 distance-blended proposals (2026-12-19), and the crossing pedestrians' hypothesis (2026-12-20). The graded TTC, the
-comfort history cut at the simulation's start and the pulling-away hypothesis (2026-12-20) left the record as it was.
+comfort history cut at the simulation's start and the pulling-away hypothesis (2026-12-20) left the record as it was;
+the junction-entry hypothesis and the proposals' speed cap in curves (2026-12-20) were recorded anew together.
 """
 
 from __future__ import annotations

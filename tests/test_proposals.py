@@ -113,8 +113,9 @@ def lateral_acceleration_on_path(path, proposals: np.ndarray) -> np.ndarray:
 def test_proposals_slow_down_for_the_turn(scenario, start_y, speed_mps):
     """At 8 m/s into a junction turn of about 10 m radius the tracker swings a metre wide, off the road (Synth14
     tuning seeds 61 and 95 of starting_left_turn): the proposals' desired speed is capped on the curve (3 m/s^2
-    laterally, braking at 1 m/s^2 from where it is ahead). The IDM follows the cap softly: about 4 m/s^2 at the
-    sharpest point against 7.4-11.5 for PDM-Closed's grid."""
+    laterally, braking at 0.5 m/s^2 from where it is ahead). The IDM follows the cap softly: at most about
+    3.6 m/s^2 at the sharpest point (where it comes too fast to brake gently) against 7.4-11.5 for PDM-Closed's
+    grid."""
     scene = scene_at(scenario, (-115.1, start_y, np.pi / 2), speed_mps)
     scoring_map = ScoringMap(scene)
     forecasts = constant_velocity_forecasts(scene, STEPS, DT)
@@ -126,7 +127,7 @@ def test_proposals_slow_down_for_the_turn(scenario, start_y, speed_mps):
     )[:grid]
     lateral_capped = lateral_acceleration_on_path(scoring_map.route_path, capped).max(axis=1)
     lateral_free = lateral_acceleration_on_path(scoring_map.route_path, free).max(axis=1)
-    assert lateral_capped.max() < 4.5 and lateral_free.max() > 7.0
+    assert lateral_capped.max() < 4.0 and lateral_free.max() > 7.0
     # the slow proposals are under the cap anyway: unchanged
     slow = np.flatnonzero(np.tile(np.asarray(config.speed_fractions), len(config.lateral_offsets_m)) <= 0.2)
     np.testing.assert_allclose(capped[slow], free[slow])
