@@ -53,10 +53,11 @@ PLANNER ?= te_planner
 synth14-seeds:
 	$(PYTHON) -m nuplan_te_planner.cli simulate --planner $(PLANNER) $(if $(filter te_planner,$(PLANNER)),--preset synth14 $(DEMO_OPTIONS)) --seeds $(SEEDS) --workers 2 --quiet --out results/seeds_$(subst -,_,$(SEEDS))_$(PLANNER) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
-# The TE planner (shipped checkpoint, its preset) on every scenario of the recorded logs in $(REALLOGS), all three
-# challenges, leaderboards per source and per log file (results/reallogs/).
+# The TE planner (shipped checkpoint, its recorded-log preset: the Synth14 options, the gate calibrated on recorded
+# frames) on every scenario of the recorded logs in $(REALLOGS), all three challenges, leaderboards per source and
+# per log file (results/reallogs/).
 reallogs:
-	$(PYTHON) -m nuplan_te_planner.cli simulate --suite reallogs --data $(REALLOGS) --planner te_planner --preset synth14 --workers 2 --quiet $(DEMO_OPTIONS) --out results/reallogs $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(PYTHON) -m nuplan_te_planner.cli simulate --suite reallogs --data $(REALLOGS) --planner te_planner --preset reallogs --workers 2 --quiet $(DEMO_OPTIONS) --out results/reallogs $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 # The slower check on every file of $(REALLOGS): each imports or is skipped with a reason, imports are deterministic,
 # the expert replay drives every scenario as the expert (tests/test_reallogs_full.py; make test leaves it out).

@@ -65,6 +65,10 @@ def _planner_spec(args: argparse.Namespace):
         from nuplan_te_planner.planner import SHIPPED_CHECKPOINT_OPTIONS
 
         options.update(SHIPPED_CHECKPOINT_OPTIONS)
+    elif args.preset == "reallogs":
+        from nuplan_te_planner.planner import SHIPPED_CHECKPOINT_REALLOG_OPTIONS
+
+        options.update(SHIPPED_CHECKPOINT_REALLOG_OPTIONS)
     for name in PLANNER_OPTIONS:
         if hasattr(args, name):  # given on the command line (the options' default is argparse.SUPPRESS)
             options[name] = getattr(args, name)
@@ -518,11 +522,11 @@ def _add_planner_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
     parser.add_argument(
         "--preset",
-        choices=["synth14"],
+        choices=["synth14", "reallogs"],
         default=None,
         help="synth14: the options the shipped checkpoint runs best with (its calibrated gate, hedged forecasts, "
-        "the plan head and the centre lines as candidates, PDM-Hybrid's output at 2 s; make demo's); options given "
-        "beside it override it",
+        "the plan head and the centre lines as candidates, PDM-Hybrid's output at 2 s; make demo's); reallogs: the "
+        "same with the gate calibrated on recorded-log frames (make reallogs'); options given beside it override it",
     )
     parser.add_argument("--thresholds", type=_thresholds, default=unset, help=THRESHOLDS_HELP + " (default: 30,28)")
     parser.add_argument(
@@ -761,9 +765,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--motion-prior",
         default=None,
-        choices=["none", "constant_velocity"],
-        help="what the decoders' means are offsets from: the agent's current position (none, GameFormer-Planner) or "
-        "its constant-velocity path; default: none, or the --init checkpoint's own",
+        choices=["none", "constant_velocity", "kinematic_fan"],
+        help="what the decoders' means are offsets from: the agent's current position (none, GameFormer-Planner), "
+        "its constant-velocity path, or one path per mode of a kinematic fan; default: none, or the --init "
+        "checkpoint's own",
     )
     tr.add_argument(
         "--control-bound-weight",

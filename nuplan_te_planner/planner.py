@@ -46,7 +46,11 @@ from nuplan_te_planner.control import (
 )
 from nuplan_te_planner.features import FeatureBuilder, FeatureConfig
 from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
-from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_THRESHOLDS, resolve_checkpoint
+from nuplan_te_planner.model.checkpoint import (
+    SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS,
+    SHIPPED_CHECKPOINT_THRESHOLDS,
+    resolve_checkpoint,
+)
 from nuplan_te_planner.model.modules import FUTURE_DT_S, FUTURE_STEPS
 from nuplan_te_planner.sanitize import sanitize_scene
 from nuplan_te_planner.scene import Scene
@@ -82,6 +86,12 @@ SHIPPED_CHECKPOINT_OPTIONS: Dict[str, object] = {
     "forecast_mode": "hedged",
     "candidate_sources": ("planner_plan", "centerline"),
     "hybrid_horizon_s": 2.0,
+}
+#: The same options with the gate calibrated on frames of recorded logs (the ``te_gameformer_reallogs`` preset,
+#: ``--preset reallogs``, ``make reallogs``): a split's own thresholds, as the paper calibrates them per split.
+SHIPPED_CHECKPOINT_REALLOG_OPTIONS: Dict[str, object] = {
+    **SHIPPED_CHECKPOINT_OPTIONS,
+    "thresholds": SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS,
 }
 #: The keys of :attr:`PlanReport.timings_ms` [ms]: features, the gated forward, the agents' forecasts, the map
 #: geometry (cached across steps), the candidates (ego modes, plan, centre-line proposals), the LQR + bicycle

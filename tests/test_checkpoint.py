@@ -161,3 +161,52 @@ def test_the_motion_prior_travels_with_the_checkpoint(tmp_path, model, inputs):
         GameFormer().load_state_dict(read_state_dict(path), strict=True)
     with pytest.raises(ValueError, match="cannot be fine-tuned"):
         with_motion_prior(converted, "none")
+
+
+def test_the_kinematic_fan_brakes_accelerates_and_turns_from_the_current_state():
+    from nuplan_te_planner.model.modules import KINEMATIC_FAN_MODES, kinematic_fan_anchor, trajectory_anchor
+
+    times_s = torch.arange(1, 81) * 0.1
+    # a car at 10 m/s heading +x, and a standing car heading +y (its fan runs along its heading)
+    states = torch.tensor([[0.0, 0.0, 0.0, 10.0, 0.0], [5.0, 5.0, torch.pi / 2, 0.0, 0.0]])
+    fan = kinematic_fan_anchor(states, times_s)  # (2, 6, 80, 2)
+    assert fan.shape == (2, len(KINEMATIC_FAN_MODES), 80, 2)
+    cv = trajectory_anchor(states, "constant_velocity")[:, 0]
+    assert torch.allclose(fan[0, 0], cv[0], atol=1e-4)  # mode 0: constant velocity
+    step = torch.linalg.norm(torch.diff(fan, dim=-2), dim=-1)
+    assert bool((step >= -1e-6).all())
+    hard = fan[0, 5]  # braking at 2.5 m/s^2 from 10 m/s stops after 20 m (Euler steps: within a metre) and stays
+    assert 19.0 < float(hard[-1, 0]) < 21.0 and torch.allclose(hard[-1], hard[-10], atol=1e-5)
+    assert float(fan[0, 1, -1, 0]) < float(fan[0, 0, -1, 0]) < float(fan[0, 2, -1, 0])  # gentle brake < CV < gentle acc
+    assert float(fan[0, 3, -1, 1]) > 1.0 and torch.allclose(fan[0, 3, :, 1], -fan[0, 4, :, 1])  # left / right arcs
+    standing = fan[1] - states[1, :2]
+    assert torch.allclose(standing[[0, 1, 3, 4, 5]], torch.zeros(5, 80, 2), atol=1e-5)  # no speed: only acc moves
+    assert float(standing[2, -1, 1]) > 20.0 and abs(float(standing[2, -1, 0])) < 1e-3  # 0.7 m/s^2 along +y
+
+
+def test_a_kinematic_fan_model_starts_each_mode_on_its_path_and_says_so(tmp_path, model, inputs):
+    from nuplan_te_planner.model.checkpoint import architecture_of, read_state_dict
+    from nuplan_te_planner.model.modules import trajectory_anchor
+    from nuplan_te_planner.training.trainer import with_motion_prior
+
+    constant_velocity = with_motion_prior(model, "constant_velocity")
+    converted = with_motion_prior(constant_velocity, "kinematic_fan").eval()  # from another prior as well
+    assert converted.motion_prior == "kinematic_fan"
+    with torch.no_grad():
+        outputs, _ = converted(inputs)
+    current = torch.cat([inputs["ego_agent_past"][:, None, -1, :5], inputs["neighbor_agents_past"][:, :10, -1, :5]], 1)
+    expected = trajectory_anchor(current, "kinematic_fan")  # (B, N, 6, 80, 2)
+    valid = outputs["agent_valid"]
+    for level in range(3):
+        means = outputs[f"level_{level}_interactions"][..., :2]
+        assert torch.allclose(means[valid], expected[valid], atol=1e-4), level
+    path = tmp_path / "fan.pth"
+    torch.save(converted.state_dict(), path)
+    assert architecture_of(read_state_dict(path))["motion_prior"] == "kinematic_fan"
+    with torch.no_grad():
+        again, _ = load_gameformer(path)(inputs)
+    assert torch.equal(again["level_2_interactions"], outputs["level_2_interactions"])
+    with pytest.raises(RuntimeError, match="kinematic_fan_prior"):
+        GameFormer().load_state_dict(read_state_dict(path), strict=True)
+    with pytest.raises(ValueError, match="6 modes"):
+        GameFormer(modalities=4, motion_prior="kinematic_fan")

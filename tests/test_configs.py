@@ -9,16 +9,17 @@ import pytest
 from omegaconf import OmegaConf
 
 from nuplan_te_planner.entropy import NORMALIZATIONS
-from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_THRESHOLDS
+from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS, SHIPPED_CHECKPOINT_THRESHOLDS
 from nuplan_te_planner.planner import CANDIDATE_SOURCES, SHIPPED_CHECKPOINT_OPTIONS
 from nuplan_te_planner.scenarios.families import FAMILIES
 from nuplan_te_planner.scoring import FORECAST_MODES
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
 #: The paper's thresholds per preset (Test14-random [30, 28]; Test14-hard [30, 25], [40, 30] for R-CLS), and those
-#: calibrated for the shipped Synth14 checkpoint (checkpoints/MODEL_CARD.md).
+#: calibrated for the shipped Synth14 checkpoint on Synth14 and on recorded-log frames (checkpoints/MODEL_CARD.md).
 PRESET_THRESHOLDS = {
     "te_gameformer_synth14": SHIPPED_CHECKPOINT_THRESHOLDS,
+    "te_gameformer_reallogs": SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS,
     "te_gameformer": (30.0, 28.0),
     "te_gameformer_test14_hard": (30.0, 25.0),
     "te_gameformer_test14_hard_reactive": (40.0, 30.0),
@@ -64,7 +65,8 @@ def test_presets_differ_only_in_thresholds_and_name():
         return {k: v for k, v in preset.items() if k not in ("thresholds", "planner_name")}
 
     for name in PRESET_THRESHOLDS:
-        expected = {**options("te_gameformer"), **(SYNTH14_OPTIONS if name == "te_gameformer_synth14" else {})}
+        shipped = name in ("te_gameformer_synth14", "te_gameformer_reallogs")
+        expected = {**options("te_gameformer"), **(SYNTH14_OPTIONS if shipped else {})}
         assert options(name) == expected, name
 
 
@@ -97,20 +99,21 @@ def test_the_cli_names_the_shipped_checkpoints_gate_as_the_synth14_preset_does()
     assert SHIPPED_CHECKPOINT_OPTIONS["thresholds"] == PRESET_THRESHOLDS["te_gameformer_synth14"]
 
 
-def test_the_cli_preset_is_the_synth14_yaml_and_options_beside_it_override_it():
+@pytest.mark.parametrize("preset", ["synth14", "reallogs"])
+def test_the_cli_preset_is_its_yaml_and_options_beside_it_override_it(preset):
     from nuplan_te_planner.cli import _planner_spec, build_parser
     from nuplan_te_planner.runner.suite import PlannerSpec
 
     parser = build_parser()
-    yaml = _preset("te_gameformer_synth14")
+    yaml = _preset(f"te_gameformer_{preset}")
     for command in (["simulate"], ["render", "--type", "changing_lane"]):
-        spec = _planner_spec(parser.parse_args([*command, "--preset", "synth14"]))
+        spec = _planner_spec(parser.parse_args([*command, "--preset", preset]))
         assert spec.thresholds == tuple(float(t) for t in yaml.thresholds)
         assert spec.forecast_mode == yaml.forecast_mode and spec.hybrid_horizon_s == yaml.hybrid_horizon_s
         assert tuple(spec.candidate_sources) == tuple(yaml.candidate_sources)
         assert spec.progress_on_route_only is yaml.progress_on_route_only
         given = parser.parse_args(
-            [*command, "--preset", "synth14", "--thresholds", "none", "--forecast-mode", "weighted"]
+            [*command, "--preset", preset, "--thresholds", "none", "--forecast-mode", "weighted"]
         )
         assert (_planner_spec(given).thresholds, _planner_spec(given).forecast_mode) == (None, "weighted")
         assert _planner_spec(given).hybrid_horizon_s == yaml.hybrid_horizon_s

@@ -212,8 +212,8 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
     assert "thresholds [135070.5312, 127436.1367]" in gated
     gated_all = [line for line in gated.splitlines() if line.startswith("| all |")][0]
 
-    def decodes(line: str) -> float:
-        return float(line.rstrip(" |").split("|")[-2])
+    def decodes(line: str) -> float:  # the column before the two fixed fans'
+        return float(line.rstrip(" |").split("|")[-3])
 
     assert decodes(gated_all) < decodes(rows["all"])  # the real-frame gate freezes agents: fewer decodes
     synth = tmp_path / "synth"

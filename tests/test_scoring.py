@@ -374,3 +374,23 @@ def test_comfort_at_the_simulations_first_step_judges_the_rollout_from_its_start
 
     assert comfortable(0) == 0.0
     assert comfortable(None) == comfortable(5) == comfortable(15) == 1.0
+
+
+def test_the_near_path_filter_never_drops_a_point_within_the_radius():
+    import shapely
+
+    from nuplan_te_planner.scoring.scene_map import ReferencePath
+
+    t = np.linspace(0.0, 1.0, 7)  # a coarse curved path: segments of ~25 m, far longer than the tree's spacing
+    xy = np.stack([150.0 * t, 20.0 * np.sin(3.0 * t)], axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    path = ReferencePath(xy, arc, np.zeros(7), np.zeros(7, int), np.full(7, np.nan), np.zeros(0))
+    points = np.random.default_rng(0).uniform([-20.0, -40.0], [170.0, 50.0], size=(5000, 2))
+    distance = shapely.distance(path.line, shapely.points(points))
+    points[:3] = [np.nan, 0.0], [np.inf, 1.0], [0.0, np.nan]
+    distance[:3] = np.inf
+    for radius in (0.5, 3.0, 10.0):
+        near = path.may_be_within(points, radius)
+        assert bool(near[distance <= radius].all())
+        assert not bool(near[:3].any())
+        assert near.mean() < 2.0 * (distance <= radius + 1.0).mean()  # and it filters: little beyond the radius

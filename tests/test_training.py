@@ -415,3 +415,12 @@ def test_the_constant_velocity_baseline_by_hand():
     assert m["planner_ade"] == pytest.approx(0.0, abs=1e-5) and m["planner_fde"] == pytest.approx(0.0, abs=1e-5)
     assert m["predictor_ade"] == pytest.approx(1.0, abs=1e-5) and m["predictor_fde"] == pytest.approx(1.0, abs=1e-5)
     assert m["predictor_miss_rate"] == 0.0  # 1 m final error is no miss (2 m)
+    # a neighbour that brakes to a stop: the kinematic-fan prior's gentle braking mode (0.7 m/s^2) is its path
+    arrays["neighbor_agents_future"][0, 0, :, 1] = 0.0
+    arrays["neighbor_agents_future"][0, 0, :, 0] = 5.0 + torch.cumsum((2.0 - 0.7 * t).clamp(min=0) * 0.1, 0)
+    braking = SampleSet(arrays, ["hand"])
+    cv, fan = constant_velocity_metrics(braking), constant_velocity_metrics(braking, fan="kinematic_fan")
+    assert fan["predictor_ade"] == pytest.approx(0.0, abs=1e-4) and cv["predictor_ade"] > 1.0
+    assert constant_velocity_metrics(braking, fan="speed_scaled")["predictor_ade"] < cv["predictor_ade"]
+    with pytest.raises(ValueError, match="fan must be one of"):
+        constant_velocity_metrics(braking, fan="fan")

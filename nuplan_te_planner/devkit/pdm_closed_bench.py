@@ -134,7 +134,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/pdm_side_by_side")
     parser.add_argument("--challenge", default="closed_loop_nonreactive_agents")
-    parser.add_argument("--te-planner", default="te_gameformer_synth14", help="the TE planner's preset")
+    parser.add_argument(
+        "--te-planner",
+        default=None,
+        help="the TE planner's preset (default: te_gameformer_synth14, te_gameformer_reallogs with --data)",
+    )
     parser.add_argument(
         "--workers", type=int, default=2, help="the thread pool's threads / Ray's threads per node (default 2)"
     )
@@ -156,6 +160,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     )
     parser.add_argument("overrides", nargs="*", help="further Hydra overrides, verbatim")
     args = parser.parse_args(argv)
+    if args.te_planner is None:
+        args.te_planner = "te_gameformer_reallogs" if args.data else "te_gameformer_synth14"
     # one worker: its run in <out>/<challenge> (as before --worker existed); several: <out>/<worker>/<challenge>
     kinds = args.worker or [None]
     outs = {kind: args.out if len(kinds) == 1 else os.path.join(args.out, kind) for kind in kinds}

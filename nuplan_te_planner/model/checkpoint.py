@@ -31,7 +31,8 @@ SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "synt
 SHIPPED_CHECKPOINT_THRESHOLDS = (2959.606, 47484.2891)
 #: The same checkpoint's gate calibrated on frames of recorded logs (``te-planner calibrate --fractions 0.4 0.4`` on
 #: the real validation files; checkpoints/MODEL_CARD.md, "On recorded traffic"): the real frames' TE is ~70 times
-#: Synth14's, so the Synth14 thresholds freeze almost everyone there. ``--thresholds reallogs``.
+#: Synth14's, so the Synth14 thresholds freeze almost no one there. ``--thresholds reallogs``, ``--preset reallogs``,
+#: the ``te_gameformer_reallogs`` preset.
 SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS = (135070.5312, 127436.1367)
 #: The checkpoint value that asks for random weights (smoke runs).
 RANDOM_WEIGHTS = "random"
@@ -138,6 +139,18 @@ def read_state_dict(path: Union[str, os.PathLike], sha256: Optional[str] = None)
 
 #: The buffer that marks a decoder trained with the constant-velocity motion prior (``GameFormer(motion_prior=...)``).
 CONSTANT_VELOCITY_PRIOR_KEY = "decoder.constant_velocity_prior"
+#: The buffer that marks a decoder trained with the kinematic-fan motion prior.
+KINEMATIC_FAN_PRIOR_KEY = "decoder.kinematic_fan_prior"
+#: Each motion prior but ``"none"`` and the state-dict key of the buffer that marks it.
+MOTION_PRIOR_KEYS = {"constant_velocity": CONSTANT_VELOCITY_PRIOR_KEY, "kinematic_fan": KINEMATIC_FAN_PRIOR_KEY}
+
+
+def motion_prior_of(state_dict: Mapping[str, torch.Tensor]) -> str:
+    """The motion prior a GameFormer state dict was trained with (``"none"`` without a prior's buffer)."""
+    marked = [prior for prior, key in MOTION_PRIOR_KEYS.items() if key in state_dict]
+    if len(marked) > 1:
+        raise ValueError(f"a state dict marked with two motion priors: {marked}")
+    return marked[0] if marked else "none"
 
 
 def architecture_of(state_dict: Mapping[str, torch.Tensor]) -> Dict[str, Union[int, str]]:
@@ -155,7 +168,7 @@ def architecture_of(state_dict: Mapping[str, torch.Tensor]) -> Dict[str, Union[i
         "decoder_levels": len(levels),
         "modalities": int(modes),
         "neighbors": int(agents) - 1,
-        "motion_prior": "constant_velocity" if CONSTANT_VELOCITY_PRIOR_KEY in state_dict else "none",
+        "motion_prior": motion_prior_of(state_dict),
     }
 
 

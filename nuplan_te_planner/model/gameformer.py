@@ -18,8 +18,8 @@ Differences from the official implementation, none of which changes a real agent
   official model returns NaN. ``ego_always_valid=False`` reproduces the official rule.
 
 One option changes the outputs, and is off by default: ``motion_prior="constant_velocity"`` reads the heads' means
-as offsets from each agent's constant-velocity path rather than from its current position (a training choice that
-the checkpoint records; see :class:`Decoder`).
+as offsets from each agent's constant-velocity path rather than from its current position, ``"kinematic_fan"`` as
+offsets from one kinematic path per mode (a training choice that the checkpoint records; see :class:`Decoder`).
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from nuplan_te_planner.model.gate import GateConfig, TrajectoryEntropyGate
 from nuplan_te_planner.model.modules import (
     FUTURE_DT_S,
     FUTURE_STEPS,
+    KINEMATIC_FAN_MODES,
     MOTION_PRIORS,
     AgentEncoder,
     CrossTransformer,
@@ -215,7 +216,8 @@ class InitialPredictionDecoder(nn.Module):
     ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Content ``(B, N, M, D)``, trajectories ``(B, N, M, T, 4)``, scores ``(B, N, M)``; zeros where not decoded.
 
-        :param anchor_xy: ``(B, N, 1 or T, 2)`` what the predicted means are offsets from (:func:`trajectory_anchor`).
+        :param anchor_xy: ``(B, N, 1 or M, 1 or T, 2)`` what the predicted means are offsets from
+            (:func:`trajectory_anchor`).
         """
         n = self._agents
         b, _, d = encoding.shape
@@ -230,7 +232,7 @@ class InitialPredictionDecoder(nn.Module):
         query = encoding[:, :n, None] + mode_query[None, None] + agent_query[None, :, None]  # (B, N, M, D)
         decoded = _decode_queries(self.query_encoder, packing, packing.gather(query), encoding, mask, False)
         traj, score = self.predictor(decoded)
-        traj = torch.cat([traj[..., :2] + packing.gather(anchor_xy)[:, None], traj[..., 2:]], dim=-1)
+        traj = torch.cat([traj[..., :2] + packing.gather(anchor_xy), traj[..., 2:]], dim=-1)
         return packing.scatter(content, decoded), packing.scatter(trajectories, traj), packing.scatter(scores, score)
 
 
@@ -258,7 +260,8 @@ class InteractionDecoder(nn.Module):
     ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One game level.
 
-        :param anchor_xy: ``(B, N, 1 or T, 2)`` what the predicted means are offsets from (:func:`trajectory_anchor`).
+        :param anchor_xy: ``(B, N, 1 or M, 1 or T, 2)`` what the predicted means are offsets from
+            (:func:`trajectory_anchor`).
         :param multi_futures: ``(B, N, M, D)`` future encodings of the level k-1 trajectories.
         :param trajectories: ``(B, N, M, T, 4)``, ``scores`` ``(B, N, M)``, ``content`` ``(B, N, M, D)``: level k-1.
         :param decode: ``(B, N)`` agents to decode at this level; the others keep their level k-1 outputs.
@@ -274,7 +277,7 @@ class InteractionDecoder(nn.Module):
         query = packing.gather(content + multi_futures)  # (P, M, D)
         decoded = _decode_queries(self.query_encoder, packing, query, key_value, key_mask, True)
         traj, score = self.decoder(decoded)
-        traj = torch.cat([traj[..., :2] + packing.gather(anchor_xy)[:, None], traj[..., 2:]], dim=-1)
+        traj = torch.cat([traj[..., :2] + packing.gather(anchor_xy), traj[..., 2:]], dim=-1)
         return packing.scatter(content, decoded), packing.scatter(trajectories, traj), packing.scatter(scores, score)
 
 
@@ -287,9 +290,11 @@ class Decoder(nn.Module):
     ``agent_decodes`` ``(B,)`` counts the agent-decodes that ran, all levels together.
 
     ``motion_prior="constant_velocity"`` makes every level's means offsets from the agent's constant-velocity path
-    instead of its current position (:func:`~nuplan_te_planner.model.modules.trajectory_anchor`); such a decoder
-    holds a ``constant_velocity_prior`` buffer, so that its state dict says so (and GameFormer-Planner's code refuses
-    it rather than misreading it).
+    instead of its current position (:func:`~nuplan_te_planner.model.modules.trajectory_anchor`);
+    ``"kinematic_fan"`` makes mode m's means offsets from the m-th path of a fixed kinematic fan
+    (:func:`~nuplan_te_planner.model.modules.kinematic_fan_anchor`; 6 modes). Such a decoder holds a
+    ``constant_velocity_prior`` or ``kinematic_fan_prior`` buffer, so that its state dict says so (and
+    GameFormer-Planner's code refuses it rather than misreading it).
     """
 
     def __init__(
@@ -305,9 +310,11 @@ class Decoder(nn.Module):
             raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, not {motion_prior!r}")
         self.levels = levels
         self.modalities = modalities
+        if motion_prior == "kinematic_fan" and modalities != len(KINEMATIC_FAN_MODES):
+            raise ValueError(f"the kinematic_fan prior has {len(KINEMATIC_FAN_MODES)} modes, not {modalities}")
         self.motion_prior = motion_prior
-        if motion_prior == "constant_velocity":
-            self.register_buffer("constant_velocity_prior", torch.ones((), dtype=torch.bool))
+        if motion_prior != "none":  # the state dict says which prior the heads' means are offsets from
+            self.register_buffer(f"{motion_prior}_prior", torch.ones((), dtype=torch.bool))
         future_encoder = FutureEncoder()  # shared by all levels, as in GameFormer-Planner
         self.initial_predictor = InitialPredictionDecoder(modalities, neighbors)
         self.interaction_stage = nn.ModuleList([InteractionDecoder(modalities, future_encoder) for _ in range(levels)])
@@ -317,7 +324,7 @@ class Decoder(nn.Module):
         n = self.initial_predictor._agents
         current_states = encoder_outputs["actors"][:, :n, -1]  # (B, N, 5)
         current_xy = current_states[..., :2]
-        anchor_xy = trajectory_anchor(current_states, self.motion_prior)  # (B, N, 1 or T, 2)
+        anchor_xy = trajectory_anchor(current_states, self.motion_prior)  # (B, N, 1 or M, 1 or T, 2)
         encoding, mask = encoder_outputs["encoding"], encoder_outputs["mask"]
         valid = ~mask[:, :n]
         valid[:, 0] = True  # the ego is always decoded: its plan is the product
@@ -451,8 +458,9 @@ class GameFormer(nn.Module):
     [1/m]) before the dynamics layer clamps them (for a training penalty on controls beyond the clamp).
 
     ``motion_prior`` (:data:`~nuplan_te_planner.model.modules.MOTION_PRIORS`): ``"none"`` is GameFormer-Planner's
-    decoder; ``"constant_velocity"`` predicts each agent's modes as offsets from its constant-velocity path (see
-    :class:`Decoder`; the same parameters, another meaning of the heads' outputs, so it is a training choice).
+    decoder; ``"constant_velocity"`` predicts each agent's modes as offsets from its constant-velocity path,
+    ``"kinematic_fan"`` mode m as offsets from the m-th path of a kinematic fan (see :class:`Decoder`; the same
+    parameters, another meaning of the heads' outputs, so it is a training choice).
     """
 
     def __init__(

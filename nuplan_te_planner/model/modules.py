@@ -21,8 +21,44 @@ FUTURE_DT_S = 0.1
 #: Map polylines are pooled over segments of this many points.
 MAP_SEGMENT_POINTS = 10
 #: What the decoders' Gaussian means are offsets from (:func:`trajectory_anchor`): ``"none"``, the agent's current
-#: position (GameFormer-Planner), or ``"constant_velocity"``, the agent's constant-velocity path.
-MOTION_PRIORS = ("none", "constant_velocity")
+#: position (GameFormer-Planner); ``"constant_velocity"``, the agent's constant-velocity path (every mode);
+#: ``"kinematic_fan"``, one kinematic path per mode (:func:`kinematic_fan_anchor`).
+MOTION_PRIORS = ("none", "constant_velocity", "kinematic_fan")
+#: The modes of the ``"kinematic_fan"`` prior, one (longitudinal acceleration [m/s^2], yaw rate [rad/s]) pair per
+#: mode, from the current speed along the direction of travel (speed never below 0): constant velocity, gentle
+#: braking, gentle acceleration, a left and a right arc, hard braking. Chosen on training and validation frames of
+#: recorded logs and Synth14 (docs/design.md): the best of these six is at 0.57-0.62x constant velocity's ADE there,
+#: against 0.68-0.90x for the speed-scaled fan of ``training.trainer.kinematic_fan_paths``.
+KINEMATIC_FAN_MODES = ((0.0, 0.0), (-0.7, 0.0), (0.7, 0.0), (0.0, 0.08), (0.0, -0.08), (-2.5, 0.0))
+#: Below this speed [m/s] the kinematic fan runs along the agent's heading, not its (noisy) velocity direction.
+KINEMATIC_FAN_HEADING_BELOW_MPS = 0.5
+
+
+def kinematic_fan_anchor(current_states: torch.Tensor, times_s: torch.Tensor) -> torch.Tensor:
+    """The paths of :data:`KINEMATIC_FAN_MODES` from each agent's current state.
+
+    Each mode keeps a constant longitudinal acceleration (the speed stops at 0) and yaw rate from the current speed,
+    along the velocity's direction (the heading below :data:`KINEMATIC_FAN_HEADING_BELOW_MPS`); the positions are the
+    explicit Euler sums of 0.1 s steps, so mode 0 is the constant-velocity path of a moving agent.
+
+    :param current_states: ``(..., >=5)`` (x, y, heading, vx, vy) [m, rad, m/s], any frame (ego frame here).
+    :param times_s: ``(T,)`` times [s] of the equally spaced steps, the first one step after now.
+    :return: ``(..., 6, T, 2)`` positions [m], same frame.
+    """
+    dtype, device = current_states.dtype, current_states.device
+    modes = torch.tensor(KINEMATIC_FAN_MODES, dtype=dtype, device=device)  # (6, 2)
+    velocity = current_states[..., 3:5]
+    speed = torch.linalg.norm(velocity, dim=-1)
+    direction = torch.where(
+        speed > KINEMATIC_FAN_HEADING_BELOW_MPS,
+        torch.atan2(velocity[..., 1], velocity[..., 0]),
+        current_states[..., 2],
+    )
+    step_s = times_s[0]
+    speeds = (speed[..., None, None] + modes[:, 0, None] * times_s).clamp(min=0.0)  # (..., 6, T)
+    yaws = direction[..., None, None] + modes[:, 1, None] * times_s
+    steps = torch.stack((speeds * torch.cos(yaws), speeds * torch.sin(yaws)), dim=-1) * step_s
+    return current_states[..., None, None, :2] + torch.cumsum(steps, dim=-2)
 
 
 def trajectory_anchor(current_states: torch.Tensor, motion_prior: str) -> torch.Tensor:
@@ -30,16 +66,20 @@ def trajectory_anchor(current_states: torch.Tensor, motion_prior: str) -> torch.
 
     :param current_states: ``(..., >=5)`` current (x, y, heading, vx, vy) [m, rad, m/s] of each agent, ego frame.
     :param motion_prior: one of :data:`MOTION_PRIORS`.
-    :return: ``(..., 1, 2)`` the current position for ``"none"``; ``(..., 80, 2)`` the positions at 0.1 .. 8 s of an
-        agent that keeps its current velocity for ``"constant_velocity"`` (the constant-velocity baseline).
+    :return: ``(..., 1, 1, 2)`` the current position for ``"none"``; ``(..., 1, 80, 2)`` the positions at 0.1 .. 8 s
+        of an agent that keeps its current velocity for ``"constant_velocity"`` (the constant-velocity baseline),
+        the same for every mode; ``(..., 6, 80, 2)`` one path per mode for ``"kinematic_fan"``
+        (:func:`kinematic_fan_anchor`). The second-last but one axis broadcasts over the modes.
     """
-    current_xy = current_states[..., None, :2]
+    if motion_prior not in MOTION_PRIORS:
+        raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, not {motion_prior!r}")
+    current_xy = current_states[..., None, None, :2]
     if motion_prior == "none":
         return current_xy
-    if motion_prior != "constant_velocity":
-        raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, not {motion_prior!r}")
     times_s = torch.arange(1, FUTURE_STEPS + 1, dtype=current_states.dtype, device=current_states.device) * FUTURE_DT_S
-    return current_xy + current_states[..., None, 3:5] * times_s[:, None]
+    if motion_prior == "kinematic_fan":
+        return kinematic_fan_anchor(current_states, times_s)
+    return current_xy + current_states[..., None, None, 3:5] * times_s[:, None]
 
 
 def multihead_attention(

@@ -231,13 +231,19 @@ def _yield_arc_m(
         return np.inf
     steps = min(forecasts.pose.shape[2], int(round(config.yield_horizon_s / dt)) + 1)
     pose = forecasts.pose[:, :, :steps]  # (A, M, T, 3)
-    s_a, d_a = path.project(pose[..., :2].reshape(-1, 2))
-    _, path_heading = path.sample(s_a)
-    s_a, d_a = s_a.reshape(pose.shape[:3]), d_a.reshape(pose.shape[:3])
-    offset = np.abs(wrap_angle(pose[..., 2] - path_heading.reshape(pose.shape[:3])))
     reach = (
         vehicle.width_m / 2 + 0.5 * np.hypot(forecasts.size_m[:, 0], forecasts.size_m[:, 1]) + config.corridor_margin_m
     )
+    # Only the poses that may lie within reach of the path can conflict: project those (the same result, a
+    # fraction of the work in dense traffic); the others keep s = NaN and d = inf, which never conflict.
+    flat = pose.reshape(-1, 3)
+    near = path.may_be_within(flat[:, :2], float(reach.max()))
+    s_flat, d_flat, offset_flat = np.full(len(flat), np.nan), np.full(len(flat), np.inf), np.zeros(len(flat))
+    if near.any():
+        s_flat[near], d_flat[near] = path.project(flat[near, :2])
+        _, path_heading = path.sample(s_flat[near])
+        offset_flat[near] = np.abs(wrap_angle(flat[near, 2] - path_heading))
+    s_a, d_a, offset = (a.reshape(pose.shape[:3]) for a in (s_flat, d_flat, offset_flat))
     conflict = (
         (np.abs(d_a) < reach[:, None, None])
         & (offset > np.deg2rad(config.yield_max_heading_offset_deg))

@@ -17,6 +17,7 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 import shapely
+from scipy.spatial import cKDTree
 
 from nuplan_te_planner.angles import principal_value
 from nuplan_te_planner.arrays import clamp
@@ -24,6 +25,9 @@ from nuplan_te_planner.scene import MapContext, PolylineSet, Scene, TrafficLight
 from nuplan_te_planner.scoring.geometry import box_corners
 
 logger = logging.getLogger(__name__)
+
+#: Spacing [m] of the points on a reference path that :meth:`ReferencePath.may_be_within` looks up.
+NEAR_PATH_SPACING_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -101,6 +105,26 @@ class ReferencePath:
         xy, heading = self.sample(s)
         d = -(points[:, 0] - xy[:, 0]) * np.sin(heading) + (points[:, 1] - xy[:, 1]) * np.cos(heading)
         return s, d
+
+    @cached_property
+    def _spaced_points(self) -> Tuple[cKDTree, float]:
+        """A KD-tree of points on the path at most :data:`NEAR_PATH_SPACING_M` apart, and their spacing [m]."""
+        count = max(2, int(np.ceil(self.length_m / NEAR_PATH_SPACING_M)) + 1)
+        arc = np.linspace(0.0, self.length_m, count)
+        return cKDTree(self.sample(arc)[0]), float(arc[1] - arc[0])
+
+    def may_be_within(self, points_xy: np.ndarray, radius_m: float) -> np.ndarray:
+        """``(N,)`` bool, False only where a point ``(N, 2)`` [m] is surely farther than ``radius_m`` from the path
+        (a cheap filter before :meth:`project`; non-finite points are False). Conservative: a point within
+        ``radius_m`` is always True, since the path's nearest point lies within half a spacing of a tree point."""
+        points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+        finite = np.isfinite(points).all(axis=1)
+        near = np.zeros(len(points), dtype=bool)
+        if finite.any():
+            tree, spacing = self._spaced_points
+            distance, _ = tree.query(points[finite], distance_upper_bound=radius_m + 0.5 * spacing + 1e-9)
+            near[finite] = np.isfinite(distance)
+        return near
 
     @cached_property
     def segment_curvature(self) -> np.ndarray:

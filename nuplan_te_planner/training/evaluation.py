@@ -4,7 +4,9 @@ A sample's source: the ``source`` column of the real-log exporter's manifest (``
 folders: ``ngsim``, ``nuscenes``, ``waymo``, ...), ``synth14`` for a file named after a Synth14 scenario type, else
 ``other`` (nuPlan samples). Every table gives the model (gate off unless thresholds are given) and the constant-velocity
 baseline (:func:`~.trainer.constant_velocity_metrics`) on the same frames, their ratio, and the best of six fixed
-kinematic modes (:func:`~.trainer.kinematic_fan_paths`): what a learned multimodal forecast has to beat.
+kinematic modes (:func:`~.trainer.kinematic_fan_paths`): what a learned multimodal forecast has to beat; beside it the
+best of the six paths of the ``kinematic_fan`` motion prior
+(:func:`~nuplan_te_planner.model.modules.kinematic_fan_anchor`), where a model trained with that prior starts.
 """
 
 from __future__ import annotations
@@ -57,8 +59,9 @@ def samples_by_source(samples: SampleFiles) -> Dict[str, SampleFiles]:
 def evaluation_rows(
     model: GameFormer, samples: SampleFiles, thresholds: Optional[Sequence[float]] = None, batch_size: int = 32
 ) -> List[dict]:
-    """Per source and for all: ``{"source", "frames", "model": metrics, "cv": metrics, "fan": metrics}`` (the fan:
-    :func:`~.trainer.kinematic_fan_paths`, six fixed kinematic modes for the neighbours)."""
+    """Per source and for all: ``{"source", "frames", "model": metrics, "cv": metrics, "fan": metrics,
+    "prior_fan": metrics}`` (the fan: :func:`~.trainer.kinematic_fan_paths`, six fixed kinematic modes for the
+    neighbours; the prior's fan: the paths of the ``kinematic_fan`` motion prior)."""
     model.set_thresholds(thresholds)
     groups = samples_by_source(samples)
     if len(groups) > 1:
@@ -69,7 +72,8 @@ def evaluation_rows(
             "frames": len(group),
             "model": evaluate(model, group, batch_size),
             "cv": constant_velocity_metrics(group),
-            "fan": constant_velocity_metrics(group, fan=True),
+            "fan": constant_velocity_metrics(group, fan="speed_scaled"),
+            "prior_fan": constant_velocity_metrics(group, fan="kinematic_fan"),
         }
         for source, group in groups.items()
     ]
@@ -80,8 +84,9 @@ def format_rows(rows: Sequence[dict]) -> str:
     lines = [
         "| source | frames | "
         + " | ".join(title + " m (CV, ratio)" for _, title in COLUMNS if "miss" not in title)
-        + " | miss rate (CV) | agent-decodes | fixed fan's best-of-6 ADE m (ratio to CV) |",
-        "| --- | ---: |" + " ---: |" * (len(COLUMNS) + 2),
+        + " | miss rate (CV) | agent-decodes | fixed fan's best-of-6 ADE m (ratio to CV) "
+        "| the kinematic-fan prior's best-of-6 ADE m (ratio) |",
+        "| --- | ---: |" + " ---: |" * (len(COLUMNS) + 3),
     ]
     for row in rows:
         cells = []
@@ -95,7 +100,11 @@ def format_rows(rows: Sequence[dict]) -> str:
         decodes = f"{row['model'].get('agent_decodes', nan):.2f}"
         fan, cv_ade = row.get("fan", {}).get("predictor_ade", nan), row["cv"].get("predictor_ade", nan)
         fan_cell = f"{fan:.3f} ({fan / cv_ade if cv_ade else nan:.2f}x)"
+        prior = row.get("prior_fan", {}).get("predictor_ade", nan)
+        prior_cell = f"{prior:.3f} ({prior / cv_ade if cv_ade else nan:.2f}x)"
         lines.append(
-            f"| {row['source']} | {row['frames']} | " + " | ".join(cells) + f" | {miss} | {decodes} | {fan_cell} |"
+            f"| {row['source']} | {row['frames']} | "
+            + " | ".join(cells)
+            + f" | {miss} | {decodes} | {fan_cell} | {prior_cell} |"
         )
     return "\n".join(lines)

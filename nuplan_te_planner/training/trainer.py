@@ -49,8 +49,8 @@ from torch import nn
 from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.model import GameFormer, load_gameformer
-from nuplan_te_planner.model.checkpoint import CONSTANT_VELOCITY_PRIOR_KEY, architecture_of, read_state_dict
-from nuplan_te_planner.model.modules import MOTION_PRIORS
+from nuplan_te_planner.model.checkpoint import MOTION_PRIOR_KEYS, architecture_of, read_state_dict
+from nuplan_te_planner.model.modules import MOTION_PRIORS, kinematic_fan_anchor
 from nuplan_te_planner.training.distributed import Processes
 from nuplan_te_planner.training.loss import (
     ONE_PROCESS,
@@ -104,7 +104,7 @@ class TrainConfig:
     bucket_batches: int = 0  # batches of similar-size samples, sorted within windows of this many (0: plain order)
     trim_padding: bool = True  # the model cuts each batch's trailing padding (same outputs; False: the padded model)
     # what the decoders' means are offsets from (MOTION_PRIORS); None: "none" for a fresh model, the --init
-    # checkpoint's own otherwise. "constant_velocity" on a checkpoint without it starts every mode at that path.
+    # checkpoint's own otherwise. Another prior than the checkpoint's starts every mode at its anchor of that prior.
     motion_prior: Optional[str] = None
 
     def __post_init__(self) -> None:
@@ -176,7 +176,8 @@ def zero_plan_output(model: GameFormer) -> None:
 
 def zero_trajectory_means(model: GameFormer) -> None:
     """Zero the rows of every level's Gaussian head that give the means (x, y of each step): each mode's means are
-    then its anchor, the constant-velocity path with ``motion_prior="constant_velocity"``. The log-sigma rows, the
+    then its anchor (:func:`~nuplan_te_planner.model.modules.trajectory_anchor`: the constant-velocity path, or the
+    mode's path of the kinematic fan). The log-sigma rows, the
     scores and everything below keep their weights; the zeroed rows learn from the first step on."""
     heads = [model.decoder.initial_predictor.predictor] + [stage.decoder for stage in model.decoder.interaction_stage]
     with torch.no_grad():
@@ -189,14 +190,15 @@ def zero_trajectory_means(model: GameFormer) -> None:
 
 
 def with_motion_prior(model: GameFormer, motion_prior: str) -> GameFormer:
-    """``model`` with ``motion_prior``: itself when it has it already; from ``"none"`` to ``"constant_velocity"`` a
-    copy of its weights whose modes start at the constant-velocity path (:func:`zero_trajectory_means`).
+    """``model`` with ``motion_prior``: itself when it has it already; otherwise a copy of its weights whose heads'
+    means are zeroed (:func:`zero_trajectory_means`), so that every mode starts at its anchor of the new prior (the
+    constant-velocity path, or its path of the kinematic fan). Everything else keeps its weights.
 
-    :raises ValueError: for the way back (a constant-velocity model's heads mean nothing without the prior).
+    :raises ValueError: for the way back to ``"none"`` (a prior's heads mean nothing without one).
     """
     if model.motion_prior == motion_prior:
         return model
-    if model.motion_prior != "none":
+    if motion_prior == "none":
         raise ValueError(f"a {model.motion_prior!r} checkpoint cannot be fine-tuned as {motion_prior!r}")
     converted = GameFormer(
         len(model.encoder.fusion_encoder.layers),
@@ -206,7 +208,8 @@ def with_motion_prior(model: GameFormer, motion_prior: str) -> GameFormer:
         motion_prior=motion_prior,
     ).to(next(model.parameters()).device)
     missing, unexpected = converted.load_state_dict(model.state_dict(), strict=False)
-    if unexpected or missing != [CONSTANT_VELOCITY_PRIOR_KEY]:
+    old_key = MOTION_PRIOR_KEYS.get(model.motion_prior)
+    if unexpected != ([old_key] if old_key else []) or missing != [MOTION_PRIOR_KEYS[motion_prior]]:
         raise ValueError(f"cannot convert the checkpoint: missing {missing}, unexpected {unexpected}")
     zero_trajectory_means(converted)
     return converted
@@ -512,12 +515,20 @@ def kinematic_fan_paths(current: torch.Tensor, times_s: torch.Tensor) -> torch.T
     return torch.cat(straight + turns, dim=-3)
 
 
+#: The fixed fans :func:`constant_velocity_metrics` can give the neighbours: the yardstick
+#: (:func:`kinematic_fan_paths`) and the paths of the ``"kinematic_fan"`` motion prior
+#: (:func:`~nuplan_te_planner.model.modules.kinematic_fan_anchor`).
+FIXED_FANS = ("speed_scaled", "kinematic_fan")
+
+
 def constant_velocity_metrics(
-    samples: torch.utils.data.Dataset, batch_size: int = 256, fan: bool = False
+    samples: torch.utils.data.Dataset, batch_size: int = 256, fan: Optional[str] = None
 ) -> Dict[str, float]:
     """:func:`evaluate`'s motion metrics of the constant-velocity baseline on ``samples``: every agent keeps its
-    current velocity (ego frame) for 8 s, the ego along its current heading; one mode each. ``fan``: the neighbours
-    get the six modes of :func:`kinematic_fan_paths` instead (best of six; the most likely is constant velocity)."""
+    current velocity (ego frame) for 8 s, the ego along its current heading; one mode each. ``fan`` (one of
+    :data:`FIXED_FANS`): the neighbours get that fan's six modes instead (best of six; the most likely is mode 0)."""
+    if fan is not None and fan not in FIXED_FANS:
+        raise ValueError(f"fan must be one of {FIXED_FANS} or None, not {fan!r}")
     totals: Dict[str, float] = {}
     t = torch.arange(1, 81, dtype=torch.float32) * 0.1  # s
     for batch in iterate_batches(samples, batch_size):
@@ -526,8 +537,10 @@ def constant_velocity_metrics(
         plan = torch.zeros(len(ego), 80, 3)
         plan[..., 0], plan[..., 1] = ego[:, None, 3] * t, ego[:, None, 4] * t  # body frame = ego frame now
         agents = torch.zeros(len(ego), 1 + n, 6 if fan else 1, 80, 2)
-        if fan:
+        if fan == "speed_scaled":
             agents[:, 1:] = kinematic_fan_paths(neighbors[:, :n], t)
+        elif fan == "kinematic_fan":
+            agents[:, 1:] = kinematic_fan_anchor(neighbors[:, :n, :5], t)
         else:
             agents[:, 1:, 0] = neighbors[:, :n, None, :2] + neighbors[:, :n, None, 3:5] * t[:, None]
         truth = batch["neighbor_agents_future"][:, :n]
