@@ -13,9 +13,13 @@ round:
   tree's weights and gate against the working tree's.
 
 It also checks that both versions give the same outputs (largest absolute difference printed). Needs a git checkout
-of the project. Example, on numpy 1.23 (nuPlan's) and one torch thread (nuPlan's workers)::
+of the project. ``--data`` takes the steps from recorded logs instead (the first scenario of each file,
+``--steps`` counted from its start, ``--preset reallogs``'s options); ``--functions`` picks what is compared (the
+model's forward needs ``--rev``'s ``gameformer.py`` to work with the working tree's other modules). Examples, on
+numpy 1.23 (nuPlan's) and one torch thread (nuPlan's workers)::
 
     python -m nuplan_te_planner.benchmarks.revision_ab --rev HEAD~1 --threads 1
+    python -m nuplan_te_planner.benchmarks.revision_ab --rev 1ff3dad --functions proposals --data ../shared/reallogs
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import sys
 import time
 import types
 from pathlib import Path
-from typing import Callable, Dict, List, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -58,12 +62,31 @@ def load_revision_module(rev: str, path: str) -> types.ModuleType:
     return module
 
 
-def capture_calls(types_: Sequence[str], log_steps: Sequence[int]) -> Tuple[object, Dict[str, List[tuple]]]:
-    """Run the working tree's planner on Synth14 steps and record the arguments of each compared function."""
+def bench_scenes(types_: Sequence[str], log_steps: Sequence[int], data: Optional[Sequence[str]]) -> List[object]:
+    """The scenes the planner is run on: Synth14 seed 0 of each type at ``log_steps``, or with ``data`` the first
+    scenario of each recorded-log file under those paths at ``log_steps`` after its start (within its duration)."""
+    if not data:
+        from nuplan_te_planner.scenarios.families import generate
+
+        return [generate(t, 0).scene(step) for t in types_ for step in log_steps]
+    from nuplan_te_planner.reallogs import find_log_files, log_scenarios
+
+    scenes = []
+    for path in find_log_files(list(data)):
+        scenarios, _ = log_scenarios(path)
+        if scenarios:
+            first = scenarios[0]
+            steps = {min(first.start_step + k, first.end_step) for k in log_steps}
+            scenes.extend(first.scene(step) for step in sorted(steps))
+    return scenes
+
+
+def capture_calls(scenes: Sequence[object], options: Dict[str, object]) -> Tuple[object, Dict[str, List[tuple]]]:
+    """Run the working tree's planner with ``options`` on ``scenes`` and record the arguments of each compared
+    function."""
     import nuplan_te_planner.planner as planner_module
     import nuplan_te_planner.scoring.forecasts as forecasts_module
-    from nuplan_te_planner.planner import SHIPPED_CHECKPOINT_OPTIONS, PlannerConfig, TEPlanner
-    from nuplan_te_planner.scenarios.families import generate
+    from nuplan_te_planner.planner import PlannerConfig, TEPlanner
 
     calls: Dict[str, List[tuple]] = {name: [] for name in FUNCTIONS}
     patched = [
@@ -84,11 +107,9 @@ def capture_calls(types_: Sequence[str], log_steps: Sequence[int]) -> Tuple[obje
         originals[(module, attribute)] = getattr(module, attribute)
         setattr(module, attribute, recorder(originals[(module, attribute)], name))
     try:
-        planner = TEPlanner(config=PlannerConfig(**SHIPPED_CHECKPOINT_OPTIONS))
-        for scenario_type in types_:
-            scenario = generate(scenario_type, 0)
-            for step in log_steps:
-                planner.plan(scenario.scene(step))
+        planner = TEPlanner(config=PlannerConfig(**options))
+        for scene in scenes:
+            planner.plan(scene)
     finally:
         for (module, attribute), function in originals.items():
             setattr(module, attribute, function)
@@ -129,21 +150,38 @@ def main(argv=None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (nuPlan's workers run one)")
     parser.add_argument("--rounds", type=int, default=21)
     parser.add_argument("--types", nargs="+", default=None, help="Synth14 types (default: all 14)")
-    parser.add_argument("--steps", nargs="+", type=int, default=[40, 90], help="log steps of each type")
+    parser.add_argument(
+        "--steps", nargs="+", type=int, default=None, help="log steps of each type (default 40 90), or with --data "
+        "steps after each scenario's start (default 10 40 70)"
+    )
+    parser.add_argument(
+        "--data", nargs="+", default=None, metavar="PATH", help="recorded logs (files or folders) instead of Synth14"
+    )
+    parser.add_argument(
+        "--functions", nargs="+", choices=[*FUNCTIONS, "model"], default=None, help="what to compare (default: all)"
+    )
     args = parser.parse_args(argv)
     logging.getLogger("nuplan_te_planner").setLevel(logging.ERROR)
     torch.set_num_threads(args.threads)
-    from nuplan_te_planner.scenarios.families import FAMILIES, generate
+    from nuplan_te_planner.planner import SHIPPED_CHECKPOINT_OPTIONS, SHIPPED_CHECKPOINT_REALLOG_OPTIONS
+    from nuplan_te_planner.scenarios.families import FAMILIES
 
     types_ = args.types or sorted(FAMILIES)
-    planner, calls = capture_calls(types_, args.steps)
+    steps = args.steps or ([10, 40, 70] if args.data else [40, 90])
+    chosen = set(args.functions or [*FUNCTIONS, "model"])
+    scenes = bench_scenes(types_, steps, args.data)
+    options = SHIPPED_CHECKPOINT_REALLOG_OPTIONS if args.data else SHIPPED_CHECKPOINT_OPTIONS
+    planner, calls = capture_calls(scenes, options)
+    where = f"{len(scenes)} recorded-log scenes" if args.data else f"{len(types_)} Synth14 types x steps {steps}"
     print(
-        f"{args.rev} against the working tree: {len(types_)} Synth14 types x steps {args.steps}, numpy "
+        f"{args.rev} against the working tree: {where}, numpy "
         f"{np.__version__}, torch {torch.__version__} with {args.threads} thread(s), {args.rounds} rounds\n"
     )
     print("| function | calls | largest difference | ms per call, " + args.rev + " | working tree | ratio |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for name, (path, attribute) in FUNCTIONS.items():
+        if name not in chosen:
+            continue
         inputs = calls[name]
         if not inputs:
             print(f"| {name} | 0 | | | | |")
@@ -154,13 +192,15 @@ def main(argv=None) -> None:
         old_ms, new_ms = time_pair(old, new, inputs, args.rounds)
         print(f"| {name} | {len(inputs)} | {difference:.1e} | {old_ms:.3f} | {new_ms:.3f} | {new_ms / old_ms:.2f} |")
 
+    if "model" not in chosen:
+        return
     model = planner.model
     old_model = load_revision_module(args.rev, MODEL_PATH).GameFormer(
         gate=model.gate.config, motion_prior=model.motion_prior
     )
     old_model.load_state_dict(model.state_dict())
     old_model.eval()
-    features = [planner.features.build(generate(t, 0).scene(args.steps[0])).tensors("cpu") for t in types_]
+    features = [planner.features.build(scene).tensors("cpu") for scene in scenes]
     inputs = [((f,), {}) for f in features]
     with torch.inference_mode():
         difference = max(_largest_difference(old_model(*a), model(*a)) for a, _ in inputs)

@@ -26,9 +26,10 @@ MAP_SEGMENT_POINTS = 10
 MOTION_PRIORS = ("none", "constant_velocity", "kinematic_fan")
 #: The modes of the ``"kinematic_fan"`` prior, one (longitudinal acceleration [m/s^2], yaw rate [rad/s]) pair per
 #: mode, from the current speed along the direction of travel (speed never below 0): constant velocity, gentle
-#: braking, gentle acceleration, a left and a right arc, hard braking. Chosen on training and validation frames of
-#: recorded logs and Synth14 (docs/design.md): the best of these six is at 0.57-0.62x constant velocity's ADE there,
-#: against 0.68-0.90x for the speed-scaled fan of ``training.trainer.kinematic_fan_paths``.
+#: braking, gentle acceleration, a left and a right arc, hard braking. Chosen among six fans on training and
+#: validation frames of recorded logs and Synth14 (docs/design.md): on the validation frames the best of these six is
+#: at 0.34 / 0.48 / 0.42x constant velocity's ADE (NGSIM / nuScenes / Synth14), the speed-scaled fan of
+#: ``training.trainer.kinematic_fan_paths`` at 0.40 / 0.47 / 0.70x.
 KINEMATIC_FAN_MODES = ((0.0, 0.0), (-0.7, 0.0), (0.7, 0.0), (0.0, 0.08), (0.0, -0.08), (-2.5, 0.0))
 #: Below this speed [m/s] the kinematic fan runs along the agent's heading, not its (noisy) velocity direction.
 KINEMATIC_FAN_HEADING_BELOW_MPS = 0.5
