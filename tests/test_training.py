@@ -238,20 +238,21 @@ def test_training_learns_and_writes_loadable_checkpoints(tiny_set, tmp_path):
     assert len(rows) == 3 and {"valid_planner_ade", "train_loss", "lr"} <= set(rows[0])
 
 
-def test_fine_tuning_with_the_constant_velocity_prior_converts_the_checkpoint_and_resumes(tiny_set, tmp_path):
+@pytest.mark.parametrize("motion_prior", ["constant_velocity", "kinematic_fan"])
+def test_fine_tuning_with_a_motion_prior_converts_the_checkpoint_and_resumes(tiny_set, tmp_path, motion_prior):
     config = TrainConfig(epochs=1, batch_size=4, seed=0, max_steps_per_epoch=1)
     train(tiny_set, None, str(tmp_path / "a"), config, progress=False)
     init = str(tmp_path / "a" / "epoch_1.pth")
-    prior = TrainConfig(epochs=1, batch_size=4, seed=0, max_steps_per_epoch=1, motion_prior="constant_velocity")
+    prior = TrainConfig(epochs=1, batch_size=4, seed=0, max_steps_per_epoch=1, motion_prior=motion_prior)
     train(tiny_set, None, str(tmp_path / "b"), prior, init_checkpoint=init, progress=False)
-    assert load_gameformer(str(tmp_path / "b" / "epoch_1.pth")).motion_prior == "constant_velocity"
+    assert load_gameformer(str(tmp_path / "b" / "epoch_1.pth")).motion_prior == motion_prior
     # a run from that checkpoint inherits its prior, and resumes with it
     inherit = TrainConfig(epochs=1, batch_size=4, seed=0, max_steps_per_epoch=1)
     cv_init = str(tmp_path / "b" / "epoch_1.pth")
     train(tiny_set, None, str(tmp_path / "c"), inherit, init_checkpoint=cv_init, progress=False)
     longer = TrainConfig(epochs=2, batch_size=4, seed=0, max_steps_per_epoch=1)
     train(tiny_set, None, str(tmp_path / "c"), longer, init_checkpoint=cv_init, progress=False, resume=True)
-    assert load_gameformer(str(tmp_path / "c" / "epoch_2.pth")).motion_prior == "constant_velocity"
+    assert load_gameformer(str(tmp_path / "c" / "epoch_2.pth")).motion_prior == motion_prior
     with pytest.raises(ValueError, match="cannot be fine-tuned"):
         back = TrainConfig(epochs=1, batch_size=4, seed=0, max_steps_per_epoch=1, motion_prior="none")
         train(tiny_set, None, str(tmp_path / "d"), back, init_checkpoint=cv_init, progress=False)
