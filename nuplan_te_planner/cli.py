@@ -367,6 +367,7 @@ def _train(args: argparse.Namespace) -> int:
             lr_milestones=defaults["lr_milestones"] if args.lr_milestones is None else tuple(args.lr_milestones),
             warmup_steps=args.warmup_steps,
             head_lr_scale=args.head_lr_scale,
+            score_lr_scale=args.score_lr_scale,
             bucket_batches=args.bucket_batches,
             seed=args.seed,
             device=args.device,
@@ -742,6 +743,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=1.0,
         help="learning-rate factor of the Gaussian heads' output layers (default 1, as GameFormer-Planner)",
+    )
+    tr.add_argument(
+        "--score-lr-scale",
+        type=float,
+        default=1.0,
+        help="learning-rate factor of the mode-score heads (default 1; a checkpoint fine-tuned with another "
+        "--motion-prior must learn anew which mode is likely)",
     )
     tr.add_argument("--max-steps-per-epoch", type=int, default=None)
     tr.add_argument(

@@ -13,7 +13,7 @@ import torch
 
 from nuplan_te_planner.cli import main
 from nuplan_te_planner.features import INPUT_NAMES, GameFormerFeatures
-from nuplan_te_planner.model import load_gameformer
+from nuplan_te_planner.model import GameFormer, load_gameformer
 from nuplan_te_planner.scenarios.families import generate
 from nuplan_te_planner.training import (
     FILE_KEYS,
@@ -425,3 +425,18 @@ def test_the_constant_velocity_baseline_by_hand():
     assert constant_velocity_metrics(braking, fan="speed_scaled")["predictor_ade"] < cv["predictor_ade"]
     with pytest.raises(ValueError, match="fan must be one of"):
         constant_velocity_metrics(braking, fan="fan")
+
+
+def test_parameter_groups_give_the_heads_and_the_score_heads_their_own_rates():
+    from nuplan_te_planner.training.trainer import parameter_groups
+
+    model = GameFormer(encoder_layers=1, decoder_levels=1)
+    assert len(parameter_groups(model, 1.0, 1.0)) == 1  # GameFormer-Planner's single group
+    groups = parameter_groups(model, 4.0, 10.0)
+    by_scale = {g["lr_scale"]: {id(p) for p in g["params"]} for g in groups}
+    names = {id(p): n for n, p in model.named_parameters()}
+    assert sorted(by_scale) == [1.0, 4.0, 10.0]
+    assert all(".gaussian.3." in names[i] for i in by_scale[4.0])
+    assert all(".score." in names[i] for i in by_scale[10.0])
+    assert not any(".score." in names[i] or ".gaussian.3." in names[i] for i in by_scale[1.0])
+    assert sum(len(ids) for ids in by_scale.values()) == len(names)  # every parameter once

@@ -86,6 +86,7 @@ class TrainConfig:
     lr_gamma: float = 0.5
     warmup_steps: int = 0  # linear learning-rate warm-up over the first optimizer steps (0: none, as the original)
     head_lr_scale: float = 1.0  # learning-rate factor of the Gaussian heads' output layers (1: as the original)
+    score_lr_scale: float = 1.0  # learning-rate factor of the mode-score heads (1: as the original)
     seed: int = 3407
     device: str = "cpu"
     encoder_layers: int = 3
@@ -239,20 +240,26 @@ def _generator(*key: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
 
 
-def parameter_groups(model: nn.Module, head_lr_scale: float) -> List[Dict[str, Any]]:
+def parameter_groups(model: nn.Module, head_lr_scale: float, score_lr_scale: float = 1.0) -> List[Dict[str, Any]]:
     """AdamW's parameter groups: the output layers of the Gaussian heads (``*.gaussian.3``, which map a 256-d
-    content to 80 positions of up to ~100 m) with ``lr_scale = head_lr_scale``, everything else with 1.
+    content to 80 positions of up to ~100 m) with ``lr_scale = head_lr_scale``, the mode-score heads (``*.score.*``)
+    with ``score_lr_scale``, everything else with 1.
 
     Adam moves each weight by about the learning rate per step, so an output layer whose outputs must grow from
     PyTorch's initial O(0.1) to tens of metres needs many steps at GameFormer-Planner's rate; a larger rate for
-    those layers alone lets them scale up sooner without speeding up the rest.
+    those layers alone lets them scale up sooner without speeding up the rest. Likewise the score heads, which must
+    learn anew which mode is likely when a checkpoint changes its motion prior, while the plan head keeps its rate.
     """
-    if head_lr_scale == 1.0:  # one group, as GameFormer-Planner's optimizer
+    if head_lr_scale == 1.0 and score_lr_scale == 1.0:  # one group, as GameFormer-Planner's optimizer
         return [{"params": list(model.parameters()), "lr_scale": 1.0}]
-    head, rest = [], []
+    groups: Dict[float, List[nn.Parameter]] = {}
     for name, parameter in model.named_parameters():
-        (head if ".gaussian.3." in name else rest).append(parameter)
-    return [{"params": rest, "lr_scale": 1.0}, {"params": head, "lr_scale": float(head_lr_scale)}]
+        scale = head_lr_scale if ".gaussian.3." in name else score_lr_scale if ".score." in name else 1.0
+        groups.setdefault(float(scale), []).append(parameter)
+    rest = groups.pop(1.0, [])
+    return [{"params": rest, "lr_scale": 1.0}] + [
+        {"params": params, "lr_scale": scale} for scale, params in groups.items()
+    ]
 
 
 def epoch_order(
@@ -729,7 +736,9 @@ class Trainer:
         model.train()
         self.raw_model = model
         self.optimizer = torch.optim.AdamW(
-            parameter_groups(model, config.head_lr_scale), lr=config.learning_rate, weight_decay=config.weight_decay
+            parameter_groups(model, config.head_lr_scale, config.score_lr_scale),
+            lr=config.learning_rate,
+            weight_decay=config.weight_decay,
         )
         self.dtype = autocast_dtype(config.precision, self.device)
         self.scaler = _grad_scaler(self.device, self.dtype == torch.float16)
