@@ -125,6 +125,13 @@ class PlannerConfig:
     :param emergency_time_s: emergency stop when the winner collides at fault within this time ...
     :param emergency_max_speed_mps: ... and the ego is not faster than this.
     :param braking_deceleration_mps2: deceleration of the emergency and fallback stops (nuPlan's comfort bound).
+    :param stop_for_tracker: True: the emergency stop, and a fallback stop where the best candidate collides at
+        fault within ``emergency_time_s``, is a reference that the LQR tracker brakes along at
+        ``braking_deceleration_mps2`` (:func:`tracked_stop`, as PDM-Closed's emergency brake). False (default): a
+        braking profile at that rate, which the tracker (it follows the reference speed 1 s ahead) brakes along at
+        only about 0.9 x the speed per second, 1.8 m/s^2 at 2 m/s. Off by default: on the recorded logs it wins
+        one reactive run and loses one non-reactive run and a comfortable one (docs/results.md). Other fallbacks
+        always use the braking profile.
     :param min_total_score: a winner at or below this total triggers the stopping fallback.
     :param hybrid_horizon_s: PDM-Hybrid's correction horizon [s]: the returned trajectory is the scored winner up to
         this time and the planner head's plan after it. None (default): the winner throughout. At least the LQR
@@ -153,6 +160,7 @@ class PlannerConfig:
     emergency_time_s: float = 2.0
     emergency_max_speed_mps: float = 5.0
     braking_deceleration_mps2: float = 4.05
+    stop_for_tracker: bool = False
     min_total_score: float = 1e-6
     hybrid_horizon_s: Optional[float] = None
     device: str = "cpu"
@@ -523,19 +531,17 @@ class TEPlanner:
         tied = total >= total.max() - SCORE_TIE_TOLERANCE
         best = int(np.lexsort((-report.candidate_prior, ~tied))[0])
         report.chosen = best
+        collides_soon = scores.time_to_at_fault_collision_s[best] <= cfg.emergency_time_s
         if total[best] <= cfg.min_total_score:
             self._note(report, "every candidate scores 0; stopping")
-            return self._stop(scene, ego_state, times, scoring_map, report, "fallback_stop")
-        if (
-            scores.time_to_at_fault_collision_s[best] <= cfg.emergency_time_s
-            and abs(ego_state.speed_mps) <= cfg.emergency_max_speed_mps
-        ):
+            return self._stop(scene, ego_state, times, scoring_map, report, "fallback_stop", hard=collides_soon)
+        if collides_soon and abs(ego_state.speed_mps) <= cfg.emergency_max_speed_mps:
             self._note(
                 report,
                 f"emergency stop: the best candidate collides at fault in "
                 f"{scores.time_to_at_fault_collision_s[best]:.1f} s",
             )
-            return self._stop(scene, ego_state, times, scoring_map, report, "emergency_stop")
+            return self._stop(scene, ego_state, times, scoring_map, report, "emergency_stop", hard=True)
         trajectory = PlannedTrajectory.from_poses(times, poses[best, : steps + 1], ego_state.speed_mps)
         if not trajectory.is_finite():
             self._note(report, "the chosen trajectory is not finite; stopping")
@@ -543,13 +549,17 @@ class TEPlanner:
         report.decision = "scored"
         return trajectory
 
-    def _stop(self, scene, ego_state, times, scoring_map, report, decision: str) -> PlannedTrajectory:
+    def _stop(
+        self, scene, ego_state, times, scoring_map, report, decision: str, hard: bool = False
+    ) -> PlannedTrajectory:
         """Brake at ``braking_deceleration_mps2`` to a standstill, along the route path where the ego follows it,
-        straight ahead otherwise."""
+        straight ahead otherwise; ``hard`` (a collision ahead) with ``stop_for_tracker``: :func:`tracked_stop`."""
         report.decision = decision
         report.chosen = -1
         speed0 = max(ego_state.speed_mps, 0.0)
         decel = self.config.braking_deceleration_mps2
+        if hard and self.config.stop_for_tracker:
+            return tracked_stop(ego_state, times, decel, self.config.lqr)
         t, distance, speed, accel = braking_profile(speed0, times, decel)
         anchor = ego_state.pose
         path = scoring_map.route_path
@@ -582,6 +592,63 @@ def braking_profile(
     speed = np.maximum(speed0 - deceleration_mps2 * t, 0.0)
     accel = np.where(t < stop_time, -deceleration_mps2, 0.0) if speed0 > 0 else np.zeros_like(t)
     return t, distance, speed, accel
+
+
+#: :func:`tracked_stop`'s braking command ``-(gain * v + damping * a)`` [m/s^2], within +-deceleration: a gain of 4
+#: per second and a damping of 0.6 of the current acceleration bring the tracker's kinematic bicycle (its
+#: acceleration lags the command by 0.2 s) from 4 m/s to below 0.05 m/s in 1.6 s and 3.0 m and hold it there (a
+#: braking profile: 4.4 m, still creeping after 4 s; PDM-Closed's gain of 10 with no damping: 1.5 m, then
+#: backwards at 0.65 m/s).
+TRACKED_STOP_GAIN_PER_S = 4.0
+TRACKED_STOP_DAMPING = 0.6
+#: :func:`tracked_stop`'s commanding reference lasts this many tracker look-aheads (2 s); nearer than 1.5 the
+#: tracker's fit of the speed 1 s ahead sees the far end and the ego drives on.
+TRACKED_STOP_COMMAND_HORIZONS = 2
+
+
+def tracked_stop(
+    state: EgoDynamicState, time_s: np.ndarray, deceleration_mps2: float, lqr: LQRConfig
+) -> PlannedTrajectory:
+    """A reference straight along the ego's heading that the LQR tracker brakes along as hard as
+    ``deceleration_mps2`` allows, on the absolute time axis ``time_s`` (``time_s[0]`` = now).
+
+    The tracker's longitudinal LQR (nuPlan's, :mod:`nuplan_te_planner.control.tracker`) commands
+    ``-gain * (v - v_ref)`` with ``v_ref`` the reference's speed ``tracking_horizon`` steps ahead and
+    ``gain = b q / (b^2 q + r)`` (``b`` the horizon [s]; 10/11 per second with nuPlan's weights). A braking profile
+    reaches 0 within that second below ``deceleration / gain`` and so asks for only ``gain * v``. This reference
+    keeps the constant speed ``v - command / gain`` (behind the ego when that is negative) so that the tracker
+    commands the braking itself, as PDM-Closed's emergency brake does, tapered near a standstill
+    (:data:`TRACKED_STOP_GAIN_PER_S`, :data:`TRACKED_STOP_DAMPING`); at or below the tracker's stopping speed the
+    same command through its stopping controller's gain. The next step replans from the new state. After 2 s
+    (:data:`TRACKED_STOP_COMMAND_HORIZONS`) the reference lies where a braking profile at ``deceleration_mps2``
+    comes to rest, so that the trajectory's far end (what the open-loop metrics compare) is a stop ahead.
+    """
+    horizon_s = lqr.tracking_horizon * lqr.discretization_time_s
+    gain = horizon_s * lqr.q_longitudinal / (horizon_s**2 * lqr.q_longitudinal + lqr.r_longitudinal)
+    speed0 = float(state.speed_mps)
+    # braking, or releasing the brake where the lagging deceleration would roll the ego backwards
+    command = float(
+        np.clip(
+            -(TRACKED_STOP_GAIN_PER_S * speed0 + TRACKED_STOP_DAMPING * float(state.acceleration_mps2)),
+            -deceleration_mps2,
+            deceleration_mps2,
+        )
+    )
+    # above the stopping speed the LQR commands -gain (v - v_ref); below it the stopping controller, -k (v - v_ref)
+    stopping = float(state.speed_mps) <= lqr.stopping_velocity_mps
+    reference_speed = speed0 + command / (lqr.stopping_proportional_gain if stopping else gain)
+    pose = np.asarray(state.pose, dtype=np.float64)
+    t, braked_m, braked_speed, braked_accel = braking_profile(speed0, time_s, deceleration_mps2)
+    # past twice the tracker's look-ahead the reference is where a stop at that rate comes to rest: the tracker's fit
+    # of the reference speed 1 s ahead does not see it, and the trajectory's far end stays where the ego will be
+    commanded = t <= TRACKED_STOP_COMMAND_HORIZONS * horizon_s + 1e-9
+    distance = np.where(commanded, reference_speed * t, braked_m)
+    direction = np.array([math.cos(pose[2]), math.sin(pose[2])])
+    xy = pose[None, :2] + distance[:, None] * direction[None]
+    poses = np.concatenate([xy, np.full((len(t), 1), pose[2])], -1)
+    speed = np.where(commanded, reference_speed, braked_speed)
+    accel = np.where(commanded, 0.0, braked_accel)
+    return PlannedTrajectory(np.asarray(time_s, dtype=np.float64), poses, speed, accel, np.zeros_like(t))
 
 
 def straight_stop(

@@ -163,8 +163,13 @@ def test_the_motion_prior_travels_with_the_checkpoint(tmp_path, model, inputs):
         with_motion_prior(converted, "none")
 
 
-def test_the_kinematic_fan_brakes_accelerates_and_turns_from_the_current_state():
-    from nuplan_te_planner.model.modules import KINEMATIC_FAN_MODES, kinematic_fan_anchor, trajectory_anchor
+def test_the_kinematic_fan_brakes_accelerates_turns_and_pulls_away_from_the_current_state():
+    from nuplan_te_planner.model.modules import (
+        KINEMATIC_FAN_MODES,
+        KINEMATIC_FAN_STANDING_MODES,
+        kinematic_fan_anchor,
+        trajectory_anchor,
+    )
 
     times_s = torch.arange(1, 81) * 0.1
     # a car at 10 m/s heading +x, and a standing car heading +y (its fan runs along its heading)
@@ -179,9 +184,14 @@ def test_the_kinematic_fan_brakes_accelerates_and_turns_from_the_current_state()
     assert 19.0 < float(hard[-1, 0]) < 21.0 and torch.allclose(hard[-1], hard[-10], atol=1e-5)
     assert float(fan[0, 1, -1, 0]) < float(fan[0, 0, -1, 0]) < float(fan[0, 2, -1, 0])  # gentle brake < CV < gentle acc
     assert float(fan[0, 3, -1, 1]) > 1.0 and torch.allclose(fan[0, 3, :, 1], -fan[0, 4, :, 1])  # left / right arcs
+    # a standing car stays (mode 0) or pulls away along its heading at five distinct rates: no two paths coincide
     standing = fan[1] - states[1, :2]
-    assert torch.allclose(standing[[0, 1, 3, 4, 5]], torch.zeros(5, 80, 2), atol=1e-5)  # no speed: only acc moves
-    assert float(standing[2, -1, 1]) > 20.0 and abs(float(standing[2, -1, 0])) < 1e-3  # 0.7 m/s^2 along +y
+    assert torch.allclose(standing[0], torch.zeros(80, 2), atol=1e-5)
+    assert bool((standing[1:, :, 0].abs() < 1e-3).all())
+    travelled = standing[:, -1, 1]
+    for (acceleration, _), distance in zip(KINEMATIC_FAN_STANDING_MODES, travelled):
+        assert abs(float(distance) - acceleration * 8.0 * 8.1 / 2) < 1e-3  # Euler sums of a * t over 0.1 .. 8 s
+    assert bool((torch.diff(travelled) > 0.5).all())
 
 
 def test_a_kinematic_fan_model_starts_each_mode_on_its_path_and_says_so(tmp_path, model, inputs):

@@ -271,13 +271,55 @@ def test_emergency_stop_before_an_unavoidable_object_at_low_speed(model):
     # every proposal touches the cone within 2 s (an object collision costs 0.5, so they still score above 0)
     cone = AgentSpec(6.0, 0.0, 0.0, 0.0, AgentType.STATIC_OBJECT, 0.5, 0.5)
     scene = make_scene(ego_speed_mps=4.0, agents=[cone])
-    result = TEPlanner(model, config=RULES).plan(scene)
+    result = TEPlanner(model, config=dataclasses.replace(RULES, stop_for_tracker=True)).plan(scene)
     assert result.report.decision == "emergency_stop"
     assert any("emergency stop" in r for r in result.report.reasons)
-    assert result.trajectory.speed_mps[-1] == 0.0
-    assert result.trajectory.acceleration_mps2[0] == pytest.approx(-4.05)
+    # the reference is built for the tracker: its LQR commands the full braking at once
+    from nuplan_te_planner.control import PACIFICA, BicycleConfig, EgoDynamicState, LQRConfig, simulate_tracking
+
+    ego = scene.ego
+    state = EgoDynamicState(ego.current_pose, 4.0, 0.0)
+    rollout = simulate_tracking(result.trajectory.pose[None], state, 3, LQRConfig(), BicycleConfig(), PACIFICA)
+    lag = BicycleConfig().accel_time_constant_s
+    assert rollout.acceleration_mps2[0, 1] == pytest.approx(-4.05 * 0.1 / (0.1 + lag), rel=0.01)
+    assert result.trajectory.pose[-1, 0] > ego.current_pose[0]  # its far end: at rest ahead of the ego
+    assert np.isfinite(result.trajectory.pose).all()
+    profile = TEPlanner(model, config=RULES).plan(scene)  # the default: a braking profile
+    assert profile.report.decision == "emergency_stop"
+    assert profile.trajectory.speed_mps[-1] == 0.0
+    assert profile.trajectory.acceleration_mps2[0] == pytest.approx(-4.05)
     faster = make_scene(ego_speed_mps=8.0, agents=[AgentSpec(40.0, 0.0, 0.0, 0.0, AgentType.STATIC_OBJECT, 0.5, 0.5)])
     assert TEPlanner(model, config=RULES).plan(faster).report.decision == "scored"
+
+
+def _driven_stop(make_trajectory, speed_mps: float, steps: int = 40):
+    """The ego's speeds [m/s] and distance [m] when it replans a stop every 0.1 s and the tracker follows it."""
+    from nuplan_te_planner.control import PACIFICA, BicycleConfig, EgoDynamicState, LQRConfig, simulate_tracking
+
+    state = EgoDynamicState(np.zeros(3), speed_mps, 0.0)
+    speeds = [speed_mps]
+    for _ in range(steps):
+        trajectory = make_trajectory(state, np.arange(81) * 0.1)
+        rollout = simulate_tracking(trajectory.pose[None], state, 1, LQRConfig(), BicycleConfig(), PACIFICA)
+        speed, acceleration = float(rollout.speed_mps[0, 1]), float(rollout.acceleration_mps2[0, 1])
+        state = EgoDynamicState(rollout.pose[0, 1], speed, acceleration)
+        speeds.append(state.speed_mps)
+    return np.array(speeds), float(state.pose[0])
+
+
+@pytest.mark.parametrize("speed_mps", [4.0, 2.0, 0.5])
+def test_the_tracked_stop_brakes_hard_and_holds_the_ego_where_a_braking_profile_creeps_on(speed_mps):
+    from nuplan_te_planner.control import LQRConfig
+    from nuplan_te_planner.planner import straight_stop, tracked_stop
+
+    tracked, tracked_m = _driven_stop(lambda state, t: tracked_stop(state, t, 4.05, LQRConfig()), speed_mps)
+    profile, profile_m = _driven_stop(
+        lambda state, t: straight_stop(state.pose, max(state.speed_mps, 0.0), t, 4.05), speed_mps
+    )
+    assert tracked_m < 0.75 * profile_m  # the profile's LQR braking is only about 0.9 v per second
+    assert abs(tracked[20]) < 0.05 and abs(tracked[-1]) < 0.01  # stopped within 2 s, and held
+    assert tracked.min() > -0.02  # never rolls backwards
+    assert profile[20] > 0.1 * speed_mps  # the profile is still moving after 2 s
 
 
 def test_hybrid_output_is_the_winner_then_the_planner_heads_plan(model):
@@ -299,9 +341,13 @@ def test_hybrid_output_is_the_winner_then_the_planner_heads_plan(model):
 def test_hybrid_output_never_splits_a_stop(model):
     cone = AgentSpec(6.0, 0.0, 0.0, 0.0, AgentType.STATIC_OBJECT, 0.5, 0.5)
     scene = make_scene(ego_speed_mps=4.0, agents=[cone])
-    result = TEPlanner(model, config=dataclasses.replace(RULES, hybrid_horizon_s=2.0)).plan(scene)
-    assert result.report.decision == "emergency_stop" and not result.report.hybrid_tail
-    assert result.trajectory.speed_mps[-1] == 0.0
+    for stop_for_tracker in (False, True):
+        rules = dataclasses.replace(RULES, stop_for_tracker=stop_for_tracker)
+        result = TEPlanner(model, config=dataclasses.replace(rules, hybrid_horizon_s=2.0)).plan(scene)
+        assert result.report.decision == "emergency_stop" and not result.report.hybrid_tail
+        alone = TEPlanner(model, config=rules).plan(scene).trajectory  # the same stop throughout
+        np.testing.assert_array_equal(result.trajectory.pose, alone.pose)
+        np.testing.assert_array_equal(result.trajectory.speed_mps, alone.speed_mps)
 
 
 @pytest.mark.parametrize("forecast_mode", ["weighted", "hedged"])

@@ -27,37 +27,46 @@ MOTION_PRIORS = ("none", "constant_velocity", "kinematic_fan")
 #: The modes of the ``"kinematic_fan"`` prior, one (longitudinal acceleration [m/s^2], yaw rate [rad/s]) pair per
 #: mode, from the current speed along the direction of travel (speed never below 0): constant velocity, gentle
 #: braking, gentle acceleration, a left and a right arc, hard braking. Chosen among six fans on training and
-#: validation frames of recorded logs and Synth14 (docs/design.md): on the validation frames the best of these six is
-#: at 0.34 / 0.48 / 0.42x constant velocity's ADE (NGSIM / nuScenes / Synth14), the speed-scaled fan of
+#: validation frames of recorded logs and Synth14 (docs/design.md). With :data:`KINEMATIC_FAN_STANDING_MODES` for
+#: standing agents, the best of six on the validation frames is at 0.35 / 0.93 / 0.36x constant velocity's ADE
+#: (NGSIM / nuScenes / Synth14; nuScenes' validation scene is parked cars whose measured speed jitters, which only
+#: a braking mode keeps in place: 0.48x with the moving fan for them), the speed-scaled fan of
 #: ``training.trainer.kinematic_fan_paths`` at 0.40 / 0.47 / 0.70x.
 KINEMATIC_FAN_MODES = ((0.0, 0.0), (-0.7, 0.0), (0.7, 0.0), (0.0, 0.08), (0.0, -0.08), (-2.5, 0.0))
-#: Below this speed [m/s] the kinematic fan runs along the agent's heading, not its (noisy) velocity direction.
-KINEMATIC_FAN_HEADING_BELOW_MPS = 0.5
+#: The modes of the ``"kinematic_fan"`` prior for a standing agent (slower than
+#: :data:`KINEMATIC_FAN_STANDING_BELOW_MPS`): staying, and pulling away along the heading at five rates [m/s^2].
+#: The moving fan's braking modes and arcs would all stay on the spot there, five paths on one point, so that the
+#: score heads learn no single "stays" mode (the fan chosen among eight on the training frames' standing
+#: neighbours, docs/design.md).
+KINEMATIC_FAN_STANDING_MODES = ((0.0, 0.0), (0.1, 0.0), (0.3, 0.0), (0.6, 0.0), (1.0, 0.0), (1.6, 0.0))
+#: Below this speed [m/s] an agent stands: the kinematic fan is :data:`KINEMATIC_FAN_STANDING_MODES` and runs along
+#: the agent's heading, not its (noisy) velocity direction.
+KINEMATIC_FAN_STANDING_BELOW_MPS = 0.5
 
 
 def kinematic_fan_anchor(current_states: torch.Tensor, times_s: torch.Tensor) -> torch.Tensor:
-    """The paths of :data:`KINEMATIC_FAN_MODES` from each agent's current state.
+    """The paths of :data:`KINEMATIC_FAN_MODES` (a standing agent: :data:`KINEMATIC_FAN_STANDING_MODES`) from each
+    agent's current state.
 
     Each mode keeps a constant longitudinal acceleration (the speed stops at 0) and yaw rate from the current speed,
-    along the velocity's direction (the heading below :data:`KINEMATIC_FAN_HEADING_BELOW_MPS`); the positions are the
-    explicit Euler sums of 0.1 s steps, so mode 0 is the constant-velocity path of a moving agent.
+    along the velocity's direction (the heading below :data:`KINEMATIC_FAN_STANDING_BELOW_MPS`); the positions are
+    the explicit Euler sums of 0.1 s steps, so mode 0 is the constant-velocity path.
 
     :param current_states: ``(..., >=5)`` (x, y, heading, vx, vy) [m, rad, m/s], any frame (ego frame here).
     :param times_s: ``(T,)`` times [s] of the equally spaced steps, the first one step after now.
     :return: ``(..., 6, T, 2)`` positions [m], same frame.
     """
     dtype, device = current_states.dtype, current_states.device
-    modes = torch.tensor(KINEMATIC_FAN_MODES, dtype=dtype, device=device)  # (6, 2)
     velocity = current_states[..., 3:5]
     speed = torch.linalg.norm(velocity, dim=-1)
-    direction = torch.where(
-        speed > KINEMATIC_FAN_HEADING_BELOW_MPS,
-        torch.atan2(velocity[..., 1], velocity[..., 0]),
-        current_states[..., 2],
-    )
+    standing = speed <= KINEMATIC_FAN_STANDING_BELOW_MPS
+    moving_modes = torch.tensor(KINEMATIC_FAN_MODES, dtype=dtype, device=device)  # (6, 2)
+    standing_modes = torch.tensor(KINEMATIC_FAN_STANDING_MODES, dtype=dtype, device=device)
+    modes = torch.where(standing[..., None, None], standing_modes, moving_modes)  # (..., 6, 2)
+    direction = torch.where(standing, current_states[..., 2], torch.atan2(velocity[..., 1], velocity[..., 0]))
     step_s = times_s[0]
-    speeds = (speed[..., None, None] + modes[:, 0, None] * times_s).clamp(min=0.0)  # (..., 6, T)
-    yaws = direction[..., None, None] + modes[:, 1, None] * times_s
+    speeds = (speed[..., None, None] + modes[..., 0, None] * times_s).clamp(min=0.0)  # (..., 6, T)
+    yaws = direction[..., None, None] + modes[..., 1, None] * times_s
     steps = torch.stack((speeds * torch.cos(yaws), speeds * torch.sin(yaws)), dim=-1) * step_s
     return current_states[..., None, None, :2] + torch.cumsum(steps, dim=-2)
 
