@@ -635,20 +635,24 @@ def tracked_stop(
         )
     )
     # above the stopping speed the LQR commands -gain (v - v_ref); below it the stopping controller, -k (v - v_ref)
-    stopping = float(state.speed_mps) <= lqr.stopping_velocity_mps
+    stopping = speed0 <= lqr.stopping_velocity_mps
     reference_speed = speed0 + command / (lqr.stopping_proportional_gain if stopping else gain)
-    pose = np.asarray(state.pose, dtype=np.float64)
     t, braked_m, braked_speed, braked_accel = braking_profile(speed0, time_s, deceleration_mps2)
     # past twice the tracker's look-ahead the reference is where a stop at that rate comes to rest: the tracker's fit
     # of the reference speed 1 s ahead does not see it, and the trajectory's far end stays where the ego will be
     commanded = t <= TRACKED_STOP_COMMAND_HORIZONS * horizon_s + 1e-9
-    distance = np.where(commanded, reference_speed * t, braked_m)
-    direction = np.array([math.cos(pose[2]), math.sin(pose[2])])
-    xy = pose[None, :2] + distance[:, None] * direction[None]
-    poses = np.concatenate([xy, np.full((len(t), 1), pose[2])], -1)
+    poses = _straight_ahead(state.pose, np.where(commanded, reference_speed * t, braked_m))
     speed = np.where(commanded, reference_speed, braked_speed)
     accel = np.where(commanded, 0.0, braked_accel)
     return PlannedTrajectory(np.asarray(time_s, dtype=np.float64), poses, speed, accel, np.zeros_like(t))
+
+
+def _straight_ahead(pose: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` poses ``distance_m`` ``(N,)`` ahead of ``pose`` (rear axle x, y, heading) along its heading."""
+    pose = np.asarray(pose, dtype=np.float64)
+    direction = np.array([math.cos(pose[2]), math.sin(pose[2])])
+    xy = pose[None, :2] + np.asarray(distance_m, dtype=np.float64)[:, None] * direction[None]
+    return np.concatenate([xy, np.full((len(xy), 1), pose[2])], -1)
 
 
 def straight_stop(
@@ -658,7 +662,5 @@ def straight_stop(
     frame), on the absolute time axis ``time_s`` (``time_s[0]`` = now). The last-resort trajectory: it needs no map.
     """
     t, distance, speed, accel = braking_profile(speed_mps, time_s, deceleration_mps2)
-    direction = np.array([math.cos(pose[2]), math.sin(pose[2])])
-    xy = np.asarray(pose[:2], dtype=np.float64)[None] + distance[:, None] * direction[None]
-    poses = np.concatenate([xy, np.full((len(t), 1), float(pose[2]))], -1)
+    poses = _straight_ahead(pose, distance)
     return PlannedTrajectory(np.asarray(time_s, dtype=np.float64), poses, speed, accel, np.zeros_like(t))
