@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
@@ -172,8 +174,9 @@ def test_the_kinematic_fan_brakes_accelerates_turns_and_pulls_away_from_the_curr
     )
 
     times_s = torch.arange(1, 81) * 0.1
-    # a car at 10 m/s heading +x, and a standing car heading +y (its fan runs along its heading)
-    states = torch.tensor([[0.0, 0.0, 0.0, 10.0, 0.0], [5.0, 5.0, torch.pi / 2, 0.0, 0.0]])
+    # a car at 10 m/s heading +x, and a standing car heading +y whose measured speed jitters at 0.3 m/s sideways
+    # (its fan runs along its heading)
+    states = torch.tensor([[0.0, 0.0, 0.0, 10.0, 0.0], [5.0, 5.0, torch.pi / 2, 0.3, 0.0]])
     fan = kinematic_fan_anchor(states, times_s)  # (2, 6, 80, 2)
     assert fan.shape == (2, len(KINEMATIC_FAN_MODES), 80, 2)
     cv = trajectory_anchor(states, "constant_velocity")[:, 0]
@@ -184,14 +187,15 @@ def test_the_kinematic_fan_brakes_accelerates_turns_and_pulls_away_from_the_curr
     assert 19.0 < float(hard[-1, 0]) < 21.0 and torch.allclose(hard[-1], hard[-10], atol=1e-5)
     assert float(fan[0, 1, -1, 0]) < float(fan[0, 0, -1, 0]) < float(fan[0, 2, -1, 0])  # gentle brake < CV < gentle acc
     assert float(fan[0, 3, -1, 1]) > 1.0 and torch.allclose(fan[0, 3, :, 1], -fan[0, 4, :, 1])  # left / right arcs
-    # a standing car stays (mode 0) or pulls away along its heading at five distinct rates: no two paths coincide
+    # the standing car creeps on at its speed (mode 0), stops (mode 1: within centimetres) or pulls away at four
+    # rates, all along its heading: no two paths coincide
     standing = fan[1] - states[1, :2]
-    assert torch.allclose(standing[0], torch.zeros(80, 2), atol=1e-5)
-    assert bool((standing[1:, :, 0].abs() < 1e-3).all())
+    assert bool((standing[..., 0].abs() < 1e-3).all())
     travelled = standing[:, -1, 1]
-    for (acceleration, _), distance in zip(KINEMATIC_FAN_STANDING_MODES, travelled):
-        assert abs(float(distance) - acceleration * 8.0 * 8.1 / 2) < 1e-3  # Euler sums of a * t over 0.1 .. 8 s
-    assert bool((torch.diff(travelled) > 0.5).all())
+    assert abs(float(travelled[0]) - 0.3 * 8.0) < 1e-3 and 0.0 <= float(travelled[1]) < 0.05
+    for (acceleration, _), distance in zip(KINEMATIC_FAN_STANDING_MODES[2:], travelled[2:]):
+        assert abs(float(distance) - (0.3 * 8.0 + acceleration * 8.0 * 8.1 / 2)) < 1e-3  # Euler sums over 0.1 .. 8 s
+    assert bool((torch.diff(travelled[[1, 0, 2, 3, 4, 5]]) > 0.5).all())
 
 
 def test_a_kinematic_fan_model_starts_each_mode_on_its_path_and_says_so(tmp_path, model, inputs):
@@ -220,3 +224,38 @@ def test_a_kinematic_fan_model_starts_each_mode_on_its_path_and_says_so(tmp_path
         GameFormer().load_state_dict(read_state_dict(path), strict=True)
     with pytest.raises(ValueError, match="6 modes"):
         GameFormer(modalities=4, motion_prior="kinematic_fan")
+
+
+def test_a_kinematic_fan_model_scores_its_modes_from_how_often_each_path_is_the_best(model, inputs):
+    from nuplan_te_planner.model.modules import (
+        KINEMATIC_FAN_MODE_LOG_PRIOR,
+        KINEMATIC_FAN_STANDING_BELOW_MPS,
+        KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR,
+    )
+    from nuplan_te_planner.training.trainer import with_motion_prior
+
+    converted = with_motion_prior(model, "kinematic_fan").eval()
+    plain = copy.deepcopy(model).eval()
+    heads = lambda m: [m.decoder.initial_predictor.predictor] + [s.decoder for s in m.decoder.interaction_stage]  # noqa: E731
+    with torch.no_grad():  # score heads that favour no mode: the logits are the prior's alone
+        for head in heads(converted) + heads(plain):
+            head.score[-1].weight.zero_()
+            head.score[-1].bias.zero_()
+        outputs, _ = converted(inputs)
+        plain_outputs, _ = plain(inputs)
+    current = torch.cat([inputs["ego_agent_past"][:, None, -1, :5], inputs["neighbor_agents_past"][:, :10, -1, :5]], 1)
+    standing = torch.linalg.norm(current[..., 3:5], dim=-1) <= KINEMATIC_FAN_STANDING_BELOW_MPS
+    valid = outputs["agent_valid"]
+    assert bool((valid & standing).any()) and bool((valid & ~standing).any())
+    moving_prior = torch.tensor(KINEMATIC_FAN_MODE_LOG_PRIOR)
+    standing_prior = torch.tensor(KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR)
+    expected = torch.where(standing[..., None], standing_prior, moving_prior)
+    for level in range(3):
+        scores = outputs[f"level_{level}_scores"]
+        assert torch.allclose(scores[valid], expected[valid], atol=1e-6), level
+        assert bool((scores[valid].argmax(-1) == 0).all())  # keeping on as now is the most likely path
+        # GameFormer-Planner's own heads (no prior): zero logits, no mode favoured
+        assert torch.equal(plain_outputs[f"level_{level}_scores"][valid], torch.zeros_like(scores[valid]))
+    # the prior is a distribution over the six paths of each kind of agent
+    for prior in (KINEMATIC_FAN_MODE_LOG_PRIOR, KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR):
+        assert abs(float(torch.tensor(prior).exp().sum()) - 1.0) < 0.01

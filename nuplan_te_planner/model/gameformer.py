@@ -43,6 +43,7 @@ from nuplan_te_planner.model.modules import (
     SelfTransformer,
     VectorMapEncoder,
     actor_padding,
+    mode_score_prior,
     segment_padding,
     trajectory_anchor,
     transformer_encoder_layer,
@@ -212,12 +213,18 @@ class InitialPredictionDecoder(nn.Module):
         self.register_buffer("agent", torch.arange(self._agents).long())
 
     def forward(
-        self, anchor_xy: torch.Tensor, encoding: torch.Tensor, mask: torch.Tensor, decode: torch.Tensor
+        self,
+        anchor_xy: torch.Tensor,
+        score_prior: Optional[torch.Tensor],
+        encoding: torch.Tensor,
+        mask: torch.Tensor,
+        decode: torch.Tensor,
     ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Content ``(B, N, M, D)``, trajectories ``(B, N, M, T, 4)``, scores ``(B, N, M)``; zeros where not decoded.
 
         :param anchor_xy: ``(B, N, 1 or M, 1 or T, 2)`` what the predicted means are offsets from
             (:func:`trajectory_anchor`).
+        :param score_prior: ``(B, N, M)`` what the mode logits are offsets from (:func:`mode_score_prior`), or None.
         """
         n = self._agents
         b, _, d = encoding.shape
@@ -233,6 +240,8 @@ class InitialPredictionDecoder(nn.Module):
         decoded = _decode_queries(self.query_encoder, packing, packing.gather(query), encoding, mask, False)
         traj, score = self.predictor(decoded)
         traj = torch.cat([traj[..., :2] + packing.gather(anchor_xy), traj[..., 2:]], dim=-1)
+        if score_prior is not None:
+            score = score + packing.gather(score_prior)
         return packing.scatter(content, decoded), packing.scatter(trajectories, traj), packing.scatter(scores, score)
 
 
@@ -250,6 +259,7 @@ class InteractionDecoder(nn.Module):
     def forward(
         self,
         anchor_xy: torch.Tensor,
+        score_prior: Optional[torch.Tensor],
         multi_futures: torch.Tensor,
         trajectories: torch.Tensor,
         scores: torch.Tensor,
@@ -262,6 +272,7 @@ class InteractionDecoder(nn.Module):
 
         :param anchor_xy: ``(B, N, 1 or M, 1 or T, 2)`` what the predicted means are offsets from
             (:func:`trajectory_anchor`).
+        :param score_prior: ``(B, N, M)`` what the mode logits are offsets from (:func:`mode_score_prior`), or None.
         :param multi_futures: ``(B, N, M, D)`` future encodings of the level k-1 trajectories.
         :param trajectories: ``(B, N, M, T, 4)``, ``scores`` ``(B, N, M)``, ``content`` ``(B, N, M, D)``: level k-1.
         :param decode: ``(B, N)`` agents to decode at this level; the others keep their level k-1 outputs.
@@ -278,6 +289,8 @@ class InteractionDecoder(nn.Module):
         decoded = _decode_queries(self.query_encoder, packing, query, key_value, key_mask, True)
         traj, score = self.decoder(decoded)
         traj = torch.cat([traj[..., :2] + packing.gather(anchor_xy), traj[..., 2:]], dim=-1)
+        if score_prior is not None:
+            score = score + packing.gather(score_prior)
         return packing.scatter(content, decoded), packing.scatter(trajectories, traj), packing.scatter(scores, score)
 
 
@@ -292,7 +305,8 @@ class Decoder(nn.Module):
     ``motion_prior="constant_velocity"`` makes every level's means offsets from the agent's constant-velocity path
     instead of its current position (:func:`~nuplan_te_planner.model.modules.trajectory_anchor`);
     ``"kinematic_fan"`` makes mode m's means offsets from the m-th path of a fixed kinematic fan
-    (:func:`~nuplan_te_planner.model.modules.kinematic_fan_anchor`; 6 modes). Such a decoder holds a
+    (:func:`~nuplan_te_planner.model.modules.kinematic_fan_anchor`; 6 modes) and its logits offsets from the
+    fan's log-prior (:func:`~nuplan_te_planner.model.modules.kinematic_fan_score_prior`). Such a decoder holds a
     ``constant_velocity_prior`` or ``kinematic_fan_prior`` buffer, so that its state dict says so (and
     GameFormer-Planner's code refuses it rather than misreading it).
     """
@@ -325,13 +339,14 @@ class Decoder(nn.Module):
         current_states = encoder_outputs["actors"][:, :n, -1]  # (B, N, 5)
         current_xy = current_states[..., :2]
         anchor_xy = trajectory_anchor(current_states, self.motion_prior)  # (B, N, 1 or M, 1 or T, 2)
+        score_prior = mode_score_prior(current_states, self.motion_prior)  # (B, N, M) or None
         encoding, mask = encoder_outputs["encoding"], encoder_outputs["mask"]
         valid = ~mask[:, :n]
         valid[:, 0] = True  # the ego is always decoded: its plan is the product
 
         outputs: Tensors = {"agent_valid": valid}
         active = valid
-        content, trajectories, scores = self.initial_predictor(anchor_xy, encoding, mask, active)
+        content, trajectories, scores = self.initial_predictor(anchor_xy, score_prior, encoding, mask, active)
         decodes = active.sum(dim=1)
         entropy = self._updated_entropy(current_xy.new_zeros(valid.shape), trajectories, scores, current_xy, active)
         self._record(outputs, 0, trajectories, scores, entropy, active)
@@ -353,7 +368,7 @@ class Decoder(nn.Module):
                 multi_futures = packing.scatter(multi_futures, encoded)
             stage = self.interaction_stage[k - 1]
             content, trajectories, scores = stage(
-                anchor_xy, multi_futures, trajectories, scores, content, encoding, mask, active
+                anchor_xy, score_prior, multi_futures, trajectories, scores, content, encoding, mask, active
             )
             decodes = decodes + active.sum(dim=1)
             entropy = self._updated_entropy(entropy, trajectories, scores, current_xy, active)

@@ -28,20 +28,34 @@ MOTION_PRIORS = ("none", "constant_velocity", "kinematic_fan")
 #: mode, from the current speed along the direction of travel (speed never below 0): constant velocity, gentle
 #: braking, gentle acceleration, a left and a right arc, hard braking. Chosen among six fans on training and
 #: validation frames of recorded logs and Synth14 (docs/design.md). With :data:`KINEMATIC_FAN_STANDING_MODES` for
-#: standing agents, the best of six on the validation frames is at 0.35 / 0.93 / 0.36x constant velocity's ADE
+#: standing agents, the best of six on the validation frames is at 0.34 / 0.49 / 0.36x constant velocity's ADE
 #: (NGSIM / nuScenes / Synth14; nuScenes' validation scene is parked cars whose measured speed jitters, which only
-#: a braking mode keeps in place: 0.48x with the moving fan for them), the speed-scaled fan of
-#: ``training.trainer.kinematic_fan_paths`` at 0.40 / 0.47 / 0.70x.
+#: a braking mode keeps in place), the speed-scaled fan of ``training.trainer.kinematic_fan_paths`` at
+#: 0.40 / 0.47 / 0.70x.
 KINEMATIC_FAN_MODES = ((0.0, 0.0), (-0.7, 0.0), (0.7, 0.0), (0.0, 0.08), (0.0, -0.08), (-2.5, 0.0))
 #: The modes of the ``"kinematic_fan"`` prior for a standing agent (slower than
-#: :data:`KINEMATIC_FAN_STANDING_BELOW_MPS`): staying, and pulling away along the heading at five rates [m/s^2].
-#: The moving fan's braking modes and arcs would all stay on the spot there, five paths on one point, so that the
-#: score heads learn no single "stays" mode (the fan chosen among eight on the training frames' standing
+#: :data:`KINEMATIC_FAN_STANDING_BELOW_MPS`): creeping on at the measured speed, stopping, and pulling away along
+#: the heading at four rates [m/s^2]. The moving fan's braking modes and arcs would all stay on the spot there,
+#: five paths on one point, so that the score heads would learn no single "stays" mode; the stopping mode keeps a
+#: parked car whose measured speed jitters in place (the fan chosen among nine on the training frames' standing
 #: neighbours, docs/design.md).
-KINEMATIC_FAN_STANDING_MODES = ((0.0, 0.0), (0.1, 0.0), (0.3, 0.0), (0.6, 0.0), (1.0, 0.0), (1.6, 0.0))
+KINEMATIC_FAN_STANDING_MODES = ((0.0, 0.0), (-2.5, 0.0), (0.3, 0.0), (0.6, 0.0), (1.0, 0.0), (1.6, 0.0))
 #: Below this speed [m/s] an agent stands: the kinematic fan is :data:`KINEMATIC_FAN_STANDING_MODES` and runs along
 #: the agent's heading, not its (noisy) velocity direction.
 KINEMATIC_FAN_STANDING_BELOW_MPS = 0.5
+
+
+#: The ``"kinematic_fan"`` prior's mode scores start from these log-probabilities (added to the score heads'
+#: logits): the log of how often each path of :data:`KINEMATIC_FAN_MODES` is the best of the six for a moving
+#: neighbour (constant velocity 55%, gentle braking 13%, gentle acceleration 27%, the arcs 1.5% and 1.2%, hard
+#: braking 1.8%) ...
+KINEMATIC_FAN_MODE_LOG_PRIOR = (-0.60, -2.01, -1.31, -4.19, -4.42, -4.02)
+#: ... and each path of :data:`KINEMATIC_FAN_STANDING_MODES` for a standing one (creeping on 62%, stopping 14%,
+#: pulling away 11%, 6%, 5%, 1%). The score heads (one MLP shared by the six mode queries) cannot favour a mode by
+#: a bias of their own, so without these the most likely mode of a fresh or converted model says nothing of how
+#: agents drive. Measured on the neighbours of the 18,470 training frames of recorded logs and Synth14
+#: (docs/design.md).
+KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR = (-0.47, -1.96, -2.19, -2.81, -2.96, -4.56)
 
 
 def kinematic_fan_anchor(current_states: torch.Tensor, times_s: torch.Tensor) -> torch.Tensor:
@@ -69,6 +83,25 @@ def kinematic_fan_anchor(current_states: torch.Tensor, times_s: torch.Tensor) ->
     yaws = direction[..., None, None] + modes[..., 1, None] * times_s
     steps = torch.stack((speeds * torch.cos(yaws), speeds * torch.sin(yaws)), dim=-1) * step_s
     return current_states[..., None, None, :2] + torch.cumsum(steps, dim=-2)
+
+
+def kinematic_fan_score_prior(current_states: torch.Tensor) -> torch.Tensor:
+    """``(..., >=5)`` current (x, y, heading, vx, vy) -> ``(..., 6)`` the log-prior of each path of
+    :func:`kinematic_fan_anchor` (:data:`KINEMATIC_FAN_MODE_LOG_PRIOR`, or
+    :data:`KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR` for an agent slower than :data:`KINEMATIC_FAN_STANDING_BELOW_MPS`)."""
+    dtype, device = current_states.dtype, current_states.device
+    standing = torch.linalg.norm(current_states[..., 3:5], dim=-1) <= KINEMATIC_FAN_STANDING_BELOW_MPS
+    moving_prior = torch.tensor(KINEMATIC_FAN_MODE_LOG_PRIOR, dtype=dtype, device=device)
+    standing_prior = torch.tensor(KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR, dtype=dtype, device=device)
+    return torch.where(standing[..., None], standing_prior, moving_prior)
+
+
+def mode_score_prior(current_states: torch.Tensor, motion_prior: str) -> Optional[torch.Tensor]:
+    """What the decoders' mode logits are offsets from: ``(..., 6)`` :func:`kinematic_fan_score_prior` for
+    ``"kinematic_fan"``, None (no offset) for the other :data:`MOTION_PRIORS`."""
+    if motion_prior not in MOTION_PRIORS:
+        raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, not {motion_prior!r}")
+    return kinematic_fan_score_prior(current_states) if motion_prior == "kinematic_fan" else None
 
 
 def trajectory_anchor(current_states: torch.Tensor, motion_prior: str) -> torch.Tensor:
