@@ -58,6 +58,12 @@ KINEMATIC_FAN_MODE_LOG_PRIOR = (-0.60, -2.01, -1.31, -4.19, -4.42, -4.02)
 KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR = (-0.47, -1.96, -2.19, -2.81, -2.96, -4.56)
 
 
+def is_standing(current_states: torch.Tensor) -> torch.Tensor:
+    """``(..., >=5)`` current (x, y, heading, vx, vy) -> ``(...)`` bool: slower than
+    :data:`KINEMATIC_FAN_STANDING_BELOW_MPS` (the kinematic fan's standing agents)."""
+    return torch.linalg.norm(current_states[..., 3:5], dim=-1) <= KINEMATIC_FAN_STANDING_BELOW_MPS
+
+
 def kinematic_fan_anchor(current_states: torch.Tensor, times_s: torch.Tensor) -> torch.Tensor:
     """The paths of :data:`KINEMATIC_FAN_MODES` (a standing agent: :data:`KINEMATIC_FAN_STANDING_MODES`) from each
     agent's current state.
@@ -73,7 +79,7 @@ def kinematic_fan_anchor(current_states: torch.Tensor, times_s: torch.Tensor) ->
     dtype, device = current_states.dtype, current_states.device
     velocity = current_states[..., 3:5]
     speed = torch.linalg.norm(velocity, dim=-1)
-    standing = speed <= KINEMATIC_FAN_STANDING_BELOW_MPS
+    standing = is_standing(current_states)
     moving_modes = torch.tensor(KINEMATIC_FAN_MODES, dtype=dtype, device=device)  # (6, 2)
     standing_modes = torch.tensor(KINEMATIC_FAN_STANDING_MODES, dtype=dtype, device=device)
     modes = torch.where(standing[..., None, None], standing_modes, moving_modes)  # (..., 6, 2)
@@ -90,7 +96,7 @@ def kinematic_fan_score_prior(current_states: torch.Tensor) -> torch.Tensor:
     :func:`kinematic_fan_anchor` (:data:`KINEMATIC_FAN_MODE_LOG_PRIOR`, or
     :data:`KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR` for an agent slower than :data:`KINEMATIC_FAN_STANDING_BELOW_MPS`)."""
     dtype, device = current_states.dtype, current_states.device
-    standing = torch.linalg.norm(current_states[..., 3:5], dim=-1) <= KINEMATIC_FAN_STANDING_BELOW_MPS
+    standing = is_standing(current_states)
     moving_prior = torch.tensor(KINEMATIC_FAN_MODE_LOG_PRIOR, dtype=dtype, device=device)
     standing_prior = torch.tensor(KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR, dtype=dtype, device=device)
     return torch.where(standing[..., None], standing_prior, moving_prior)
