@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import math
 import sys
 from typing import List, Optional, Tuple
 
@@ -322,6 +323,18 @@ def _nuplan_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _repeat_pattern(text: str) -> Tuple[str, float]:
+    """``GLOB=FACTOR`` of ``te-planner train --repeat`` -> (glob, factor)."""
+    pattern, sep, factor = text.rpartition("=")
+    try:
+        value = float(factor)
+    except ValueError:
+        value = float("nan")
+    if not sep or not pattern or not math.isfinite(value) or value < 0:
+        raise ValueError(f"--repeat takes GLOB=FACTOR with a factor >= 0 (e.g. 'nuscenes_*=4'), got {text!r}")
+    return pattern, value
+
+
 def _train(args: argparse.Namespace) -> int:
     import json
     import os
@@ -379,6 +392,7 @@ def _train(args: argparse.Namespace) -> int:
             precision=args.precision,
             dropout=args.dropout,
             motion_prior=args.motion_prior,
+            repeats=tuple(_repeat_pattern(text) for text in args.repeat),
             **{k: defaults[k] if v is None else v for k, v in workflow.items()},
         )
         out, train_dir, valid_dir, init = args.out, args.train, args.valid, args.init
@@ -750,6 +764,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="learning-rate factor of the mode-score heads (default 1; a checkpoint fine-tuned with another "
         "--motion-prior must learn anew which mode is likely)",
+    )
+    tr.add_argument(
+        "--repeat",
+        action="append",
+        default=[],
+        metavar="GLOB=FACTOR",
+        help="draw the training samples whose name matches GLOB FACTOR times per epoch (e.g. 'nuscenes_*=4'; 0.5: "
+        "a random half of them each epoch); repeatable, the first matching pattern counts, the rest once",
     )
     tr.add_argument("--max-steps-per-epoch", type=int, default=None)
     tr.add_argument(

@@ -7,6 +7,7 @@ import csv
 import os
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -22,8 +23,10 @@ from nuplan_te_planner.training import (
     SampleFiles,
     SampleSet,
     TrainConfig,
+    epoch_draw,
     epoch_order,
     gameformer_loss,
+    sample_repeats,
     sample_token_counts,
     synth14_samples,
     train,
@@ -66,6 +69,77 @@ def test_the_epoch_order_is_a_seeded_permutation_and_batches_share_it():
         assert shares[0][step] + shares[1][step] == whole[step]  # two shares make the global batch
     assert list(EpochBatches(order, 4, steps=3, start=2)) == whole[2:]
     assert len(list(EpochBatches(order, 4, steps=3, world_size=4))) == 2  # the last 2 samples: a share would be empty
+
+
+def test_repeat_factors_draw_each_source_as_often_as_asked_in_every_epoch():
+    names = [f"ngsim_{i}" for i in range(10)] + [f"nuscenes_{i}" for i in range(3)] + ["lane_change_1000_0020"]
+    group, factors = sample_repeats(names, [("nuscenes_*", 3), ("ngsim_*", 0.5)])
+    assert group.tolist() == [1] * 10 + [0] * 3 + [2] and factors == [3.0, 0.5, 1.0]
+    draws = [epoch_draw(group, factors, seed=7, epoch=e) for e in (1, 2)]
+    for draw in draws:
+        counts = torch.bincount(draw, minlength=len(names)).tolist()
+        assert counts[10:13] == [3, 3, 3] and counts[13] == 1  # every nuScenes sample 3 times, the other once
+        assert sorted(counts[:10]) == [0] * 5 + [1] * 5  # a random half of NGSIM
+        order = epoch_order(len(draw), 7, 1, draw=draw)
+        assert sorted(order.tolist()) == sorted(draw.tolist())  # the order shuffles the epoch's draw
+    assert not torch.equal(torch.sort(draws[0][:10])[0], torch.sort(draws[1][:10])[0])  # another half next epoch
+    assert torch.equal(draws[0], epoch_draw(group, factors, seed=7, epoch=1))
+    # the first matching pattern counts; one that earlier ones leave without a sample is a mistake
+    assert sample_repeats(names, [("nuscenes_1", 5), ("n*", 2)])[0].tolist()[:13] == [1] * 11 + [0, 1]
+    with pytest.raises(ValueError, match=r"\['nuscenes_\*'\] match no training sample"):
+        sample_repeats(names, [("n*", 2), ("nuscenes_*", 0)])
+    with pytest.raises(ValueError, match="match no training sample"):
+        sample_repeats(names, [("waymo_*", 2)])
+    with pytest.raises(ValueError, match="no training sample to draw"):
+        sample_repeats(names[:10], [("ngsim_*", 0)])
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        TrainConfig(repeats=(("ngsim_*", -1),))
+
+
+def test_a_run_with_repeat_factors_takes_the_drawn_epoch_and_resumes_exactly(sample_dir, tmp_path, capsys):
+    files = SampleFiles.from_directory(sample_dir, 10)
+    # 4 changing_lane samples x 2, 4 near_multiple_vehicles x 0.5, 4 stopping_with_lead once: 14 per epoch
+    config = TrainConfig(
+        epochs=2,
+        batch_size=4,
+        learning_rate=1e-3,
+        seed=2,
+        dropout=0.0,
+        repeats=(("changing_lane_*", 2), ("near_multiple_vehicles_*", 0.5)),
+    )
+    whole = train(files, None, str(tmp_path / "whole"), config, progress=False)
+    assert whole.finished and whole.step == 2 * 4 and whole.samples == 2 * 14
+    first = train(files, None, str(tmp_path / "pieces"), config, progress=False, stop_after_steps=5)
+    assert not first.finished and first.step == 5
+    rest = train(files, None, str(tmp_path / "pieces"), config, progress=False, resume=True)
+    assert rest.finished and [log.train for log in rest.logs] == [log.train for log in whole.logs]
+    assert (
+        _max_difference(_weights(tmp_path / "whole" / "epoch_2.pth"), _weights(tmp_path / "pieces" / "epoch_2.pth"))
+        == 0
+    )
+    with pytest.raises(ValueError, match="repeats="):  # another mix computes another run
+        train(files, None, str(tmp_path / "pieces"), replace(config, epochs=3, repeats=()), progress=False, resume=True)
+    # the command line: GLOB=FACTOR, a bad one refused with the form it takes
+    run = str(tmp_path / "cli")
+    args = [
+        "train",
+        "--train",
+        sample_dir,
+        "--out",
+        run,
+        "--epochs",
+        "1",
+        "--batch-size",
+        "4",
+        "--max-steps-per-epoch",
+        "1",
+    ]
+    assert main([*args, "--repeat", "changing_lane_*=2", "--repeat", "near_multiple_vehicles_*=0"]) == 0
+    assert "samples drawn per epoch: changing_lane_* 4 x 2, near_multiple_vehicles_* 4 x 0, others 4 x 1 = 12" in (
+        capsys.readouterr().out
+    )
+    assert main([*args, "--repeat", "changing_lane_*"]) == 2
+    assert "GLOB=FACTOR" in capsys.readouterr().err
 
 
 def test_bucketed_orders_put_samples_of_similar_size_together(sample_dir):

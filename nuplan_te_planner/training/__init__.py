@@ -37,9 +37,11 @@ from nuplan_te_planner.training.trainer import (
     TrainConfig,
     Trainer,
     TrainResult,
+    epoch_draw,
     epoch_order,
     evaluate,
     motion_metrics,
+    sample_repeats,
     train,
 )
 
@@ -57,6 +59,7 @@ __all__ = [
     "Trainer",
     "TrainResult",
     "TrainingSample",
+    "epoch_draw",
     "epoch_order",
     "evaluate",
     "future_targets",
@@ -69,6 +72,7 @@ __all__ = [
     "planning_loss",
     "read_sample",
     "sample_paths",
+    "sample_repeats",
     "sample_token_counts",
     "scenario_type_counts",
     "scenario_type_of",

@@ -11,7 +11,9 @@ What a long run needs:
 * any map-style dataset, read through torch's ``DataLoader`` (``workers`` processes, pinned memory on GPUs):
   :class:`~nuplan_te_planner.training.samples.SampleFiles` streams sample files, memory does not grow with them;
 * the batch order of epoch ``e`` is a seeded permutation of ``(seed, e)`` (:func:`epoch_order`), so any step of any
-  epoch can be found again;
+  epoch can be found again; ``repeats`` (glob patterns on the sample names with a factor each, :func:`sample_repeats`)
+  draw a source more or less often than its share of the files, e.g. a small recorded-log set beside a large
+  generated one;
 * ``train_state.pt``, written at every epoch end, every ``checkpoint_every_steps`` and when ``max_minutes`` is up:
   model, optimizer, schedule, gradient scaler, every process's RNG states, epoch, step and position in the epoch, the
   running sums of the epoch's metrics. ``train(..., resume=True)`` continues from it to the same weights as a run
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import fnmatch
 import hashlib
 import logging
 import math
@@ -107,6 +110,9 @@ class TrainConfig:
     # what the decoders' means are offsets from (MOTION_PRIORS); None: "none" for a fresh model, the --init
     # checkpoint's own otherwise. Another prior than the checkpoint's starts every mode at its anchor of that prior.
     motion_prior: Optional[str] = None
+    # (glob, factor) pairs: samples whose name matches the glob are drawn factor times per epoch (the first matching
+    # pattern counts; others once), :func:`sample_repeats`; () draws every sample once, GameFormer-Planner's epoch
+    repeats: Tuple[Tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -116,6 +122,10 @@ class TrainConfig:
         object.__setattr__(self, "lr_milestones", tuple(int(m) for m in self.lr_milestones))
         if self.motion_prior is not None and self.motion_prior not in MOTION_PRIORS:
             raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, got {self.motion_prior!r}")
+        repeats = tuple((str(pattern), float(factor)) for pattern, factor in self.repeats)  # a JSON list read back
+        if any(not math.isfinite(factor) or factor < 0 for _, factor in repeats):
+            raise ValueError(f"repeat factors must be finite and >= 0, got {repeats}")
+        object.__setattr__(self, "repeats", repeats)
 
 
 @dataclass
@@ -262,6 +272,44 @@ def parameter_groups(model: nn.Module, head_lr_scale: float, score_lr_scale: flo
     ]
 
 
+def sample_repeats(names: Sequence[str], repeats: Sequence[Tuple[str, float]]) -> Tuple[torch.Tensor, List[float]]:
+    """Each sample's repeat group under ``repeats`` ((glob, factor) pairs, matched with :func:`fnmatch.fnmatchcase`
+    against the sample's name, the first matching pattern counting): the group of each sample (an index into the
+    returned factors; the last group, factor 1, holds the samples that no pattern matches) and the groups' factors.
+
+    :raises ValueError: when a pattern matches no sample (a typo would silently train on the plain mix) or when the
+        factors leave no sample to draw.
+    """
+    factors = [float(factor) for _, factor in repeats] + [1.0]
+    group = torch.full((len(names),), len(repeats), dtype=torch.long)
+    for index, name in enumerate(names):
+        for g, (pattern, _) in enumerate(repeats):
+            if fnmatch.fnmatchcase(name, pattern):
+                group[index] = g
+                break
+    counts = torch.bincount(group, minlength=len(factors))
+    unmatched = [pattern for g, (pattern, _) in enumerate(repeats) if counts[g] == 0]
+    if unmatched:
+        raise ValueError(f"repeat patterns {unmatched} match no training sample (names look like {names[0]!r})")
+    if sum(round(f * int(n)) for f, n in zip(factors, counts)) == 0:
+        raise ValueError(f"the repeat factors {list(repeats)} leave no training sample to draw")
+    return group, factors
+
+
+def epoch_draw(group: torch.Tensor, factors: Sequence[float], seed: int, epoch: int) -> torch.Tensor:
+    """The samples of ``epoch`` under repeat groups (:func:`sample_repeats`), unordered: a group of n samples with
+    factor r gives ``round(r * n)`` draws, every sample ``floor(r)`` times and a random subset of the group (seeded
+    by ``(seed, epoch)``) for the fraction, so the epoch's length is the same in every epoch."""
+    generator = _generator(seed, epoch, 0)
+    draws = []
+    for g, factor in enumerate(factors):
+        members = torch.nonzero(group == g).flatten()
+        count = round(factor * len(members))
+        whole, rest = divmod(count, max(len(members), 1))
+        draws += [members] * whole + [members[torch.randperm(len(members), generator=generator)[:rest]]]
+    return torch.cat(draws)
+
+
 def epoch_order(
     size: int,
     seed: int,
@@ -269,15 +317,21 @@ def epoch_order(
     sample_sizes: Optional[torch.Tensor] = None,
     batch_size: int = 32,
     bucket_batches: int = 0,
+    draw: Optional[torch.Tensor] = None,
 ) -> torch.Tensor:
-    """The sample order of ``epoch`` (1-based): a permutation of ``range(size)`` seeded by ``(seed, epoch)`` alone.
+    """The sample order of ``epoch`` (1-based): a permutation of ``range(size)`` seeded by ``(seed, epoch)`` alone,
+    or, given ``draw`` (the epoch's samples, :func:`epoch_draw`; ``size`` then is its length), of those samples.
 
     With ``bucket_batches`` B > 1 and ``sample_sizes`` (one number per sample, e.g. :func:`sample_token_counts`),
     batches hold samples of similar size, so that the model's padding trim cuts each batch to its own scenes: the
     permutation is cut into windows of ``B * batch_size`` samples, each window sorted by size and cut into batches,
     and the batches of a window shuffled (a partial last batch stays last).
     """
+    if draw is not None and len(draw) != size:
+        raise ValueError(f"size {size} is not the length of the draw ({len(draw)})")
     order = torch.randperm(size, generator=_generator(seed, epoch))
+    if draw is not None:
+        order = draw[order]
     if bucket_batches <= 1 or sample_sizes is None:
         return order
     window = bucket_batches * batch_size
@@ -755,7 +809,25 @@ class Trainer:
                 broadcast_buffers=False,  # the model's buffers are constants
             )
         self.pool = CountPool(processes.sum, processes.world_size) if processes.distributed else ONE_PROCESS
-        self.steps_per_epoch = math.ceil(len(self.train_set) / config.batch_size)
+        self.repeat_groups: Optional[Tuple[torch.Tensor, List[float]]] = None
+        self.epoch_length = len(self.train_set)
+        if config.repeats:
+            names = getattr(self.train_set, "names", None)
+            if names is None:
+                raise ValueError("repeats need a training set with sample names (SampleFiles, SampleSet)")
+            group, factors = sample_repeats(names, config.repeats)
+            self.repeat_groups = group, factors
+            self.epoch_length = len(epoch_draw(group, factors, config.seed, 1))
+            if self.progress:
+                counts = torch.bincount(group, minlength=len(factors)).tolist()
+                labels = [pattern for pattern, _ in config.repeats] + ["others"]
+                print(
+                    "samples drawn per epoch: "
+                    + ", ".join(f"{label} {n} x {f:g}" for label, n, f in zip(labels, counts, factors))
+                    + f" = {self.epoch_length}",
+                    flush=True,
+                )
+        self.steps_per_epoch = math.ceil(self.epoch_length / config.batch_size)
         if config.max_steps_per_epoch is not None:
             self.steps_per_epoch = min(self.steps_per_epoch, config.max_steps_per_epoch)
         self.sample_sizes = (
@@ -849,8 +921,15 @@ class Trainer:
     def epoch_batches(self) -> EpochBatches:
         """This process's batches of the epoch in progress, from the step it stands at."""
         config, run = self.config, self.run
+        draw = None if self.repeat_groups is None else epoch_draw(*self.repeat_groups, config.seed, run.epoch)
         order = epoch_order(
-            len(self.train_set), config.seed, run.epoch, self.sample_sizes, config.batch_size, config.bucket_batches
+            self.epoch_length,
+            config.seed,
+            run.epoch,
+            self.sample_sizes,
+            config.batch_size,
+            config.bucket_batches,
+            draw,
         )
         return EpochBatches(
             order,
