@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import math
 import sys
 from typing import List, Optional, Tuple
 
@@ -324,13 +323,13 @@ def _nuplan_dataset(args: argparse.Namespace) -> int:
 
 
 def _repeat_pattern(text: str) -> Tuple[str, float]:
-    """``GLOB=FACTOR`` of ``te-planner train --repeat`` -> (glob, factor)."""
+    """``GLOB=FACTOR`` of ``te-planner train --repeat`` -> (glob, factor); :class:`TrainConfig` checks the factor."""
     pattern, sep, factor = text.rpartition("=")
     try:
-        value = float(factor)
-    except ValueError:
-        value = float("nan")
-    if not sep or not pattern or not math.isfinite(value) or value < 0:
+        value = float(factor) if sep and pattern else None
+    except ValueError:  # not a number: the same message as a missing "="
+        value = None
+    if value is None:
         raise ValueError(f"--repeat takes GLOB=FACTOR with a factor >= 0 (e.g. 'nuscenes_*=4'), got {text!r}")
     return pattern, value
 

@@ -140,6 +140,8 @@ def test_a_run_with_repeat_factors_takes_the_drawn_epoch_and_resumes_exactly(sam
     )
     assert main([*args, "--repeat", "changing_lane_*"]) == 2
     assert "GLOB=FACTOR" in capsys.readouterr().err
+    assert main([*args, "--repeat", "changing_lane_*=-1"]) == 2
+    assert "finite and >= 0" in capsys.readouterr().err
 
 
 def test_bucketed_orders_put_samples_of_similar_size_together(sample_dir):
