@@ -570,6 +570,14 @@ def _add_planner_options(parser: argparse.ArgumentParser) -> None:
         default=unset,
         help="score a candidate's progress only until its centre leaves the route's lanes (nuPlan's rule)",
     )
+    parser.add_argument(
+        "--precision",
+        choices=["32", "bf16", "auto"],
+        default=unset,
+        help="the model forward's arithmetic: 32 (float32, default), bf16 (bfloat16 autocast: about 0.6x the forward's "
+        "time on CPUs with AVX512-BF16 or AMX, centimetres from float32's outputs), auto (bf16 where the device "
+        "computes it natively)",
+    )
     parser.add_argument("--device", default="cpu", help=DEVICE_HELP)
 
 

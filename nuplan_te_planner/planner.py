@@ -52,6 +52,7 @@ from nuplan_te_planner.model.checkpoint import (
     resolve_checkpoint,
 )
 from nuplan_te_planner.model.modules import FUTURE_DT_S, FUTURE_STEPS
+from nuplan_te_planner.model.precision import INFERENCE_PRECISIONS, autocast, inference_autocast_dtype
 from nuplan_te_planner.sanitize import sanitize_scene
 from nuplan_te_planner.scene import Scene
 from nuplan_te_planner.scoring import (
@@ -137,6 +138,11 @@ class PlannerConfig:
         this time and the planner head's plan after it. None (default): the winner throughout. At least the LQR
         tracker's look-ahead (1 s), so that the reference the tracker steers towards is the winner's.
     :param device: torch device of the model.
+    :param precision: the forward's arithmetic (:data:`~nuplan_te_planner.model.precision.INFERENCE_PRECISIONS`):
+        ``"32"`` float32 (default; the exactness tests' and the recorded steps'), ``"bf16"`` bfloat16 autocast
+        (matrix products and attention in bfloat16, norms and outputs in float32; about 0.6x the forward's time
+        on a CPU with AVX512-BF16, centimetres from float32's outputs), ``"auto"`` bfloat16 where the device
+        computes it natively, else float32 (:func:`~nuplan_te_planner.model.precision.has_native_bf16`).
     :param crossings: with hedged forecasts, the hypothesis that a pedestrian standing at a crosswalk on the route,
         facing it, steps out (:mod:`nuplan_te_planner.scoring.crossings`); None: no such hypothesis.
     :param pulling_away: with hedged forecasts, the hypothesis that a vehicle or cyclist that is accelerating keeps
@@ -164,6 +170,7 @@ class PlannerConfig:
     min_total_score: float = 1e-6
     hybrid_horizon_s: Optional[float] = None
     device: str = "cpu"
+    precision: str = "32"
     features: FeatureConfig = field(default_factory=FeatureConfig)
     scorer: ScorerConfig = field(default_factory=lambda: PLANNER_SCORER)
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
@@ -183,6 +190,8 @@ class PlannerConfig:
         object.__setattr__(self, "candidate_sources", sources)
         if self.thresholds is not None:
             object.__setattr__(self, "thresholds", tuple(float(t) for t in self.thresholds))
+        if self.precision not in INFERENCE_PRECISIONS:
+            raise ValueError(f"precision must be one of {INFERENCE_PRECISIONS}, got {self.precision!r}")
         if self.forecast_mode not in FORECAST_MODES:
             raise ValueError(f"forecast_mode must be one of {FORECAST_MODES}, got {self.forecast_mode!r}")
         model_horizon_s = FUTURE_STEPS * FUTURE_DT_S
@@ -350,6 +359,7 @@ class TEPlanner:
         self.config = config
         self.model = model.to(config.device).eval()
         self.model.set_gate(config.gate)
+        self._autocast_dtype = inference_autocast_dtype(config.precision, torch.device(config.device))
         self.features = FeatureBuilder(config.features)
         self.scorer = CandidateScorer(config.scorer, config.vehicle)
         # the map geometry of recent steps (consecutive steps mostly see the same map elements)
@@ -467,7 +477,8 @@ class TEPlanner:
         features = self.features.build(scene)
         report.timings_ms["features"] = (time.perf_counter() - t0) * 1000.0
         try:
-            with torch.inference_mode():  # no autograd bookkeeping: the step never backpropagates
+            # no autograd bookkeeping (the step never backpropagates); the configured precision
+            with torch.inference_mode(), autocast(self._autocast_dtype, torch.device(self.config.device)):
                 decoder, plan = self.model(features.tensors(self.config.device))
         except Exception as error:  # any model failure falls back; the cause is logged and reported
             self._note(report, f"model failed ({type(error).__name__}: {error}); planning without it")

@@ -39,12 +39,26 @@ def test_planner_bench_times_every_stage_on_sparse_and_dense_scenes_and_the_trim
 
     planner_bench.main(
         ["--runs", "1", "--warmup", "0", "--synth14-runs", "1", "--types", "changing_lane", "--thread-runs", "0"]
+        + ["--precision-runs", "1"]
     )
     out = capsys.readouterr().out
+    stages, precision_table = out.split("bfloat16 autocast against float32")
+    precision_rows = [line.split() for line in precision_table.splitlines()[2:] if line.strip()]
+    precision_rows = [row for row in precision_rows if row[-6] in ("32", "bf16")]
+    assert len(precision_rows) == 8  # four scenes, float32 and bf16 each
+    for row in precision_rows:
+        model_ms, step_ms, model_x, step_x, gap_m = map(float, row[-5:])
+        assert 0 < model_ms < step_ms and gap_m >= 0
+        if row[-6] == "32":
+            assert model_x == 1.0 and step_x == 1.0 and gap_m == 0.0
+        else:
+            # rounding moves the plan by centimetres (tests/test_precision.py, gate off); with the preset's gate a
+            # TE near a threshold may freeze another agent set, hence a looser bound here
+            assert 0 < gap_m < 5.0
     assert "Synth14 model stage" in out and "trimmed / padded" in out
-    rows = {line.split()[0] + " " + line.split()[1]: line for line in out.splitlines() if line.strip()}
+    rows = {line.split()[0] + " " + line.split()[1]: line for line in stages.splitlines() if line.strip()}
     assert "traffic 10" in rows and "traffic 40" in rows
-    dense = [line for line in out.splitlines() if line.strip().startswith("city grid") and "/ traffic" not in line]
+    dense = [line for line in stages.splitlines() if line.strip().startswith("city grid") and "/ traffic" not in line]
     assert len(dense) == 2  # a stage row and a metric-group row
     agents, lanes = map(int, dense[0].split()[2].split("/"))
     assert agents == 45 and 50 <= lanes <= 75

@@ -14,6 +14,7 @@ def test_round_trip_of_a_saved_state_dict(tmp_path, model, inputs):
     path = tmp_path / "model.pth"
     torch.save(model.state_dict(), path)
     loaded = load_gameformer(path)
+    loaded.set_gate(model.gate.config)  # the gate's settings are the planner's, not the state dict's
     with torch.no_grad():
         a, plan_a = model(inputs)
         b, plan_b = loaded(inputs)

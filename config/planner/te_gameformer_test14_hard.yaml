@@ -17,6 +17,7 @@ te_gameformer_test14_hard:
   hybrid_horizon_s: null              # e.g. 2.0: PDM-Hybrid's output, winner to 2 s then the learned plan
   device: cpu                         # or cuda
   torch_threads: null                 # intra-op threads; null keeps torch's default
+  precision: "32"                     # the forward's arithmetic: "32" (float32) | bf16 (bfloat16 autocast: ~0.6x the forward on CPUs with AVX512-BF16 / AMX, cm from float32) | auto (bf16 where native)
   query_radius_m: 60.0                # lanes and crosswalks (GameFormer-Planner's map query)
   drivable_radius_m: 110.0            # drivable area and stop lines for the scorer
   repair_route: true                  # PDM-Closed's route repair at the first step (false: the route as given)

@@ -14,6 +14,10 @@ thread, the step alone, two planners in two threads, and one planner beside a th
 nuPlan's own simulation does in the thread next to a planner under ``single_machine_thread_pool``), each in-process
 and in a step process of its own (:mod:`nuplan_te_planner.step_process`), with each row's ratio to the step alone.
 
+Then the forward in bfloat16 autocast (``PlannerConfig(precision="bf16")``) against float32, the two planners
+alternated step by step on the same scenes (``--precision-runs`` rounds; 0 skips it): model stage and whole step
+medians, their ratios, and how far the bf16 planner's plan-head candidate lies from float32's.
+
 Then the model stage on Synth14 scenes (seed 0, log step 50 of each type, or ``--types``), with the model's padding
 trim (the default) and without, alternated step by step: ``traffic_scene`` fills every input slot, Synth14 frames
 hold 2-26 lanes and 0-11 agents of the 40 and 20 the inputs are padded to.
@@ -186,6 +190,55 @@ def thread_rows(checkpoint, config: PlannerConfig, runs: int) -> Dict[str, Dict[
         torch.set_num_threads(threads_before)
 
 
+def bench_precision(
+    scenes: Dict[str, Scene], planners: Dict[str, TEPlanner], runs: int
+) -> Dict[str, Dict[str, Dict[str, List[float]]]]:
+    """Per scene, per precision: the model stage's and the step's milliseconds of ``runs`` steps, the planners
+    alternated step by step, and (``plan_gap_m``) the largest distance [m] of each step's plan-head candidate from
+    the first planner's."""
+    samples = {name: {p: {"model": [], "total": [], "plan_gap_m": []} for p in planners} for name in scenes}
+    for name, scene in scenes.items():
+        for planner in planners.values():
+            planner.plan(scene)  # warm-up
+        for _ in range(runs):
+            plans = {}
+            for precision, planner in planners.items():
+                report = planner.plan(scene).report
+                samples[name][precision]["model"].append(report.timings_ms["model"])
+                samples[name][precision]["total"].append(report.timings_ms["total"])
+                sources = report.candidate_sources
+                plans[precision] = (
+                    report.candidate_poses[sources.index("planner_plan")] if "planner_plan" in sources else None
+                )
+            first = next(iter(plans.values()))
+            for precision, plan in plans.items():
+                gap = np.nan if plan is None or first is None else float(np.abs(plan[:, :2] - first[:, :2]).max())
+                samples[name][precision]["plan_gap_m"].append(gap)
+    return samples
+
+
+def format_precision(samples: Dict[str, Dict[str, Dict[str, List[float]]]]) -> str:
+    """Model and step medians [ms] per precision, each precision's ratio to the first, and the plan gap."""
+    median = statistics.median
+    precisions = list(next(iter(samples.values())))
+    base = precisions[0]
+    lines = [
+        f"{'scene (agents/lanes)':>22} {'precision':>9} {'model':>8} {'step':>8} {'model x':>8} {'step x':>8} "
+        f"{'plan gap m':>10}"
+    ]
+    for name, rows in samples.items():
+        for precision in precisions:
+            row = rows[precision]
+            model, step = median(row["model"]), median(row["total"])
+            model_x = model / median(rows[base]["model"])
+            step_x = step / median(rows[base]["total"])
+            gap = max(row["plan_gap_m"])
+            lines.append(
+                f"{name:>22} {precision:>9} {model:8.1f} {step:8.1f} {model_x:8.2f} {step_x:8.2f} {gap:10.3f}"
+            )
+    return "\n".join(lines)
+
+
 def bench_trim(planner: TEPlanner, types: List[str], runs: int) -> Dict[bool, List[float]]:
     """Model-stage milliseconds of each Synth14 scene, trim on and off alternated (same outputs either way)."""
     from nuplan_te_planner.scenarios.families import generate
@@ -221,6 +274,9 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--thread-runs", type=int, default=5, help="steps per row of the table beside other threads (0: skip it)"
     )
+    parser.add_argument(
+        "--precision-runs", type=int, default=5, help="rounds of the bf16-against-float32 table (0: skip it)"
+    )
     args = parser.parse_args(argv)
     logging.getLogger("nuplan_te_planner").setLevel(logging.ERROR)
     torch.set_num_threads(args.threads)
@@ -246,6 +302,13 @@ def main(argv=None) -> None:
     if args.thread_runs > 0:
         print(f"\ntraffic 20, 1 torch thread, {args.thread_runs} steps per row:\n")
         print(format_threads(thread_rows(args.checkpoint, config, args.thread_runs)))
+    if args.precision_runs > 0:
+        from nuplan_te_planner.model.precision import has_native_bf16
+
+        planners = {p: TEPlanner(planner.model, config=replace(config, precision=p)) for p in ("32", "bf16")}
+        native = "native" if has_native_bf16(torch.device("cpu")) else "emulated (no AVX512-BF16 / AMX)"
+        print(f"\nbfloat16 autocast against float32, cpu bf16 {native}, {args.precision_runs} alternated rounds:\n")
+        print(format_precision(bench_precision(scenes, planners, args.precision_runs)))
     from nuplan_te_planner.scenarios.families import FAMILIES
 
     types = args.types or sorted(FAMILIES)

@@ -130,6 +130,8 @@ class TEGameFormerPlanner(AbstractPlanner):
     :param hybrid_horizon_s: PDM-Hybrid's output: the scored winner up to this time [s], the planner head's plan
         after it (None: the winner throughout; see :class:`PlannerConfig`).
     :param device: torch device; :param torch_threads: intra-op threads (None: torch's default).
+    :param precision: the forward's arithmetic, ``"32"`` (float32), ``"bf16"`` or ``"auto"``
+        (:attr:`PlannerConfig.precision <nuplan_te_planner.planner.PlannerConfig>`).
     :param query_radius_m: / :param drivable_radius_m: map query radii (see :class:`SceneBuilder`).
     :param repair_route: repair the scenario's route at the first planning step (:mod:`nuplan_te_planner.route`:
         prepend the roadblocks from the ego to the route, fill gaps), as PDM-Closed does; False uses it as given,
@@ -169,6 +171,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         hybrid_horizon_s: Optional[float] = None,
         device: str = "cpu",
         torch_threads: Optional[int] = None,
+        precision: str = "32",
         query_radius_m: float = 60.0,
         drivable_radius_m: float = 110.0,
         repair_route: bool = True,
@@ -195,6 +198,7 @@ class TEGameFormerPlanner(AbstractPlanner):
             forecast_mode=str(forecast_mode),
             hybrid_horizon_s=None if hybrid_horizon_s is None else float(hybrid_horizon_s),
             device=str(device),
+            precision=str(precision),
             vehicle=vehicle_from_devkit(get_pacifica_parameters()),
             crossings=(base.crossings or CrossingConfig()) if crossing_hypotheses else None,
             pulling_away=_pulling_away(base.pulling_away, pulling_away_hypotheses, junction_entry_hypotheses),

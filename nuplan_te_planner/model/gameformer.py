@@ -456,7 +456,9 @@ class NeuralPlanner(nn.Module):
         mask[:, 0] = False
         route_encoding = self.route_fusion(env_encoding, route_encoding, route_encoding, mask)
         env_route_encoding = torch.cat([env_encoding, route_encoding], dim=-1).amax(dim=1)  # max over modes
-        return self.plan_decoder(env_route_encoding).reshape(-1, self._future_len, 2)
+        controls = self.plan_decoder(env_route_encoding).reshape(-1, self._future_len, 2)
+        # under autocast the product is in reduced precision: the dynamics layer sums 80 steps of it in float32
+        return controls.to(env_encoding.dtype)
 
     def forward(
         self, env_encoding: torch.Tensor, route_lanes: torch.Tensor, initial_state: torch.Tensor

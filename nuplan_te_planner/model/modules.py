@@ -196,7 +196,7 @@ class AgentEncoder(nn.Module):
         self.motion = nn.LSTM(agent_dim, 256, 2, batch_first=True)
 
     def forward(self, history: torch.Tensor) -> torch.Tensor:
-        if history.device.type == "cpu" and _cpu_autocast_enabled():
+        if history.device.type == "cpu" and _cpu_autocast_enabled() and not _cpu_lstm_in_autocast():
             # oneDNN has no reduced-precision LSTM on CPUs without bf16 instructions: this layer stays in float32
             with torch.autocast("cpu", enabled=False):
                 encoded, _ = self.motion(history.float())
@@ -210,6 +210,18 @@ def _cpu_autocast_enabled() -> bool:
         return torch.is_autocast_enabled("cpu")
     except TypeError:  # torch < 2.4
         return torch.is_autocast_cpu_enabled()
+
+
+def _cpu_lstm_in_autocast() -> bool:
+    """Whether the CPU's autocast may run the LSTMs: in bfloat16, on a CPU with native bf16 kernels, without
+    autograd (the planner step, validation); training steps keep them in float32, as every other CPU does."""
+    from nuplan_te_planner.model.precision import has_native_bf16
+
+    try:
+        dtype = torch.get_autocast_dtype("cpu")
+    except AttributeError:  # torch < 2.4
+        dtype = torch.get_autocast_cpu_dtype()
+    return dtype == torch.bfloat16 and not torch.is_grad_enabled() and has_native_bf16(torch.device("cpu"))
 
 
 class VectorMapEncoder(nn.Module):

@@ -43,6 +43,7 @@ class PlannerSpec:
     hybrid_horizon_s: Optional[float] = None
     candidate_sources: Optional[Tuple[str, ...]] = None  # None: PlannerConfig's default (all sources)
     device: str = "cpu"  # the model's torch device (each worker process opens its own CUDA context)
+    precision: str = "32"  # the forward's arithmetic: 32, bf16, auto (PlannerConfig.precision)
     progress_on_route_only: bool = False  # ScorerConfig.progress_on_route_only
 
     def planner_config(self):
@@ -57,6 +58,7 @@ class PlannerSpec:
             forecast_mode=self.forecast_mode,
             hybrid_horizon_s=self.hybrid_horizon_s,
             device=self.device,
+            precision=self.precision,
             scorer=replace(PLANNER_SCORER, progress_on_route_only=self.progress_on_route_only),
             **sources,
         )

@@ -29,12 +29,22 @@ def polygons_overlap(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray
     """
     a, b = np.broadcast_arrays(np.asarray(corners_a, dtype=np.float64), np.asarray(corners_b, dtype=np.float64))
     edges = np.concatenate([a[..., [1, 2], :] - a[..., [0, 1], :], b[..., [1, 2], :] - b[..., [0, 1], :]], axis=-2)
-    axes = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)  # (..., 4, 2) edge normals, unnormalised
-    ax, ay = axes[..., :, None, 0], axes[..., :, None, 1]
-    proj_a = ax * a[..., None, :, 0] + ay * a[..., None, :, 1]  # (..., 4 axes, 4 corners)
-    proj_b = ax * b[..., None, :, 0] + ay * b[..., None, :, 1]
-    separated = (proj_a.max(-1) < proj_b.min(-1)) | (proj_b.max(-1) < proj_a.min(-1))
-    return ~separated.any(-1)
+    ax, ay = -edges[..., 1], edges[..., 0]  # (..., 4) edge normals, unnormalised
+    low_a, high_a = _projected_span(ax, ay, a)
+    low_b, high_b = _projected_span(ax, ay, b)
+    separated = (high_a < low_b) | (high_b < low_a)  # (..., 4 axes)
+    return ~(separated[..., 0] | separated[..., 1] | separated[..., 2] | separated[..., 3])
+
+
+def _projected_span(ax: np.ndarray, ay: np.ndarray, corners: np.ndarray):
+    """The smallest and largest projection ``(..., 4 axes)`` of the four ``corners (..., 4, 2)`` on each axis.
+
+    Element-wise minima and maxima of the four corners' projections: a reduction over an axis of four is several
+    times slower in numpy (the scorer's TTC and collision checks test thousands of box pairs a step)."""
+    p0, p1, p2, p3 = (ax * corners[..., k, None, 0] + ay * corners[..., k, None, 1] for k in range(4))
+    low = np.minimum(np.minimum(p0, p1), np.minimum(p2, p3))
+    high = np.maximum(np.maximum(p0, p1), np.maximum(p2, p3))
+    return low, high
 
 
 def segment_as_polygon(start_xy: np.ndarray, end_xy: np.ndarray) -> np.ndarray:

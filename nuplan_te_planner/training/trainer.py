@@ -31,7 +31,6 @@ head against the logged ego future; predictor ADE / FDE [m] of the neighbours' b
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import fnmatch
 import hashlib
@@ -54,6 +53,7 @@ from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.model import GameFormer, load_gameformer
 from nuplan_te_planner.model.checkpoint import MOTION_PRIOR_KEYS, architecture_of, read_state_dict
 from nuplan_te_planner.model.modules import MOTION_PRIORS, kinematic_fan_anchor
+from nuplan_te_planner.model.precision import TRAINING_PRECISIONS, autocast, training_autocast_dtype
 from nuplan_te_planner.training.distributed import Processes
 from nuplan_te_planner.training.loss import (
     ONE_PROCESS,
@@ -67,7 +67,6 @@ from nuplan_te_planner.training.samples import EGO_VALID_KEY, iterate_batches, s
 
 logger = logging.getLogger(__name__)
 
-PRECISIONS = ("32", "bf16", "fp16", "auto")
 #: Settings a resumed run may change (how the run is carried out, not what it computes).
 RESUMABLE_CHANGES = ("epochs", "workers", "threads", "checkpoint_every_steps", "validate_every_steps", "trim_padding")
 STATE_FILE = "train_state.pt"
@@ -99,7 +98,7 @@ class TrainConfig:
     control_bound_weight: float = 0.0  # weight of the penalty on plan controls beyond their clamp (0: as the original)
     zero_init_plan_output: bool = False  # fresh models: plan head's last layer zero, i.e. start at constant velocity
     max_steps_per_epoch: Optional[int] = None  # cap (smoke runs); None = the whole training set each epoch
-    precision: str = "32"  # one of PRECISIONS
+    precision: str = "32"  # one of TRAINING_PRECISIONS
     dropout: Optional[float] = None  # every dropout of the model set to this (None: the model's 0.1)
     workers: int = 0  # DataLoader worker processes (0: read in the training process)
     threads: Optional[int] = None  # torch intra-op threads (None: torch's default, the cores)
@@ -115,8 +114,8 @@ class TrainConfig:
     repeats: Tuple[Tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.precision not in TRAINING_PRECISIONS:
+            raise ValueError(f"precision must be one of {TRAINING_PRECISIONS}, got {self.precision!r}")
         if self.batch_size < 1 or self.epochs < 1:
             raise ValueError(f"batch_size and epochs must be positive, got {self.batch_size} and {self.epochs}")
         object.__setattr__(self, "lr_milestones", tuple(int(m) for m in self.lr_milestones))
@@ -627,15 +626,6 @@ def constant_velocity_metrics(
     return _pool(totals)
 
 
-def autocast_dtype(precision: str, device: torch.device) -> Optional[torch.dtype]:
-    """The autocast dtype of a precision setting on ``device`` (None: float32, no autocast)."""
-    if precision == "auto":
-        if device.type != "cuda":
-            return None
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return {"32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
-
-
 def _grad_scaler(device: torch.device, enabled: bool):
     if hasattr(torch, "amp") and hasattr(torch.amp, "GradScaler"):
         return torch.amp.GradScaler(device.type, enabled=enabled)
@@ -794,7 +784,7 @@ class Trainer:
             lr=config.learning_rate,
             weight_decay=config.weight_decay,
         )
-        self.dtype = autocast_dtype(config.precision, self.device)
+        self.dtype = training_autocast_dtype(config.precision, self.device)
         self.scaler = _grad_scaler(self.device, self.dtype == torch.float16)
         if resume:
             self._resume()
@@ -993,8 +983,7 @@ class Trainer:
         step = run.step_in_epoch
         global_size = len(sampler.global_batch(step))
         batch = _to_device(batch, self.device)
-        autocast = torch.autocast(self.device.type, dtype=self.dtype) if self.dtype else contextlib.nullcontext()
-        with autocast:
+        with autocast(self.dtype, self.device):
             terms, plan, last, best, outputs = _step(
                 self.model,
                 self.raw_model.decoder.levels,
