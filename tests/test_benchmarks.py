@@ -67,6 +67,26 @@ def test_planner_bench_times_every_stage_on_sparse_and_dense_scenes_and_the_trim
     assert "/ traffic 20 step median" in out
 
 
+def test_planner_bench_adds_recorded_log_frames_with_the_recorded_log_gate(capsys):
+    import pathlib
+
+    from nuplan_te_planner.benchmarks import planner_bench
+    from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS
+
+    fixture = pathlib.Path(__file__).parent / "data" / "reallogs" / "ngsim" / "USA_Peach-4_8_T-1.xml"
+    scenes = planner_bench.recorded_log_scenes([str(fixture)])
+    assert len(scenes) == 4 and all("Peach-4_8_T-1 @" in name for name in scenes)
+    steps = [int(name.split("@")[1]) for name in scenes]
+    assert len(set(steps)) == 4 and steps == sorted(steps)  # four frames spread over the scenario
+    planner_bench.main(
+        ["--runs", "1", "--warmup", "0", "--synth14-runs", "1", "--types", "changing_lane", "--thread-runs", "0"]
+        + ["--precision-runs", "0", "--data", str(fixture)]
+    )
+    out = capsys.readouterr().out
+    assert f"gate {tuple(SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS)}" in out
+    assert sum(1 for line in out.splitlines() if "Peach-4_8_T-1 @" in line) == 8  # stage and metric-group rows
+
+
 def test_the_thread_table_times_each_arrangement_and_divides_by_the_step_alone():
     import threading
     import time

@@ -18,6 +18,9 @@ Then the forward in bfloat16 autocast (``PlannerConfig(precision="bf16")``) agai
 alternated step by step on the same scenes (``--precision-runs`` rounds; 0 skips it): model stage and whole step
 medians, their ratios, and how far the bf16 planner's plan-head candidate lies from float32's.
 
+``--data PATH ...`` adds four frames, spread evenly over the first scenario, of each recorded log to the scenes, and
+the synth14 preset becomes the recorded-log preset (its gate calibrated on recorded frames).
+
 Then the model stage on Synth14 scenes (seed 0, log step 50 of each type, or ``--types``), with the model's padding
 trim (the default) and without, alternated step by step: ``traffic_scene`` fills every input slot, Synth14 frames
 hold 2-26 lanes and 0-11 agents of the 40 and 20 the inputs are padded to.
@@ -39,7 +42,13 @@ import torch
 
 from nuplan_te_planner.model import GameFormer
 from nuplan_te_planner.model.checkpoint import RANDOM_WEIGHTS
-from nuplan_te_planner.planner import PLAN_STAGES, SHIPPED_CHECKPOINT_OPTIONS, PlannerConfig, TEPlanner
+from nuplan_te_planner.planner import (
+    PLAN_STAGES,
+    SHIPPED_CHECKPOINT_OPTIONS,
+    SHIPPED_CHECKPOINT_REALLOG_OPTIONS,
+    PlannerConfig,
+    TEPlanner,
+)
 from nuplan_te_planner.scenarios import traffic_scene
 from nuplan_te_planner.scenarios.city_grid import city_grid_scene
 from nuplan_te_planner.scene import Scene
@@ -59,6 +68,24 @@ def bench_scenes() -> Dict[str, Scene]:
     scenes = {f"traffic {n}": traffic_scene(n, seed=n) for n in (10, 20, 40)}
     dense = city_grid_scene()
     scenes[f"city grid {len(dense.agents)}/{len(dense.map.lanes)}"] = dense
+    return scenes
+
+
+def recorded_log_scenes(paths: List[str], frames: int = 4) -> Dict[str, Scene]:
+    """``frames`` scenes spread evenly over the first scenario of each recorded log under ``paths`` (files or
+    folders; :mod:`nuplan_te_planner.reallogs`), named by file and log step."""
+    from nuplan_te_planner.reallogs import find_log_files, log_scenarios
+    from nuplan_te_planner.reallogs.scenarios import file_stem
+
+    scenes: Dict[str, Scene] = {}
+    for path in find_log_files(paths):
+        scenarios, _ = log_scenarios(path)
+        if not scenarios:
+            continue
+        scenario = scenarios[0]
+        every = max(scenario.duration_steps // frames, 1)
+        for step in range(scenario.start_step, scenario.start_step + scenario.duration_steps, every)[:frames]:
+            scenes[f"{file_stem(path)[-14:]} @{step}"] = scenario.scene(step)
     return scenes
 
 
@@ -277,11 +304,23 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--precision-runs", type=int, default=5, help="rounds of the bf16-against-float32 table (0: skip it)"
     )
+    parser.add_argument(
+        "--data",
+        nargs="+",
+        default=None,
+        metavar="PATH",
+        help="recorded logs (ScenarioNet / CommonRoad files or folders): four frames of each file's first scenario "
+        "join the scenes, with the recorded-log preset's gate",
+    )
     args = parser.parse_args(argv)
     logging.getLogger("nuplan_te_planner").setLevel(logging.ERROR)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    config = PlannerConfig(**SHIPPED_CHECKPOINT_OPTIONS) if args.preset == "synth14" else PlannerConfig()
+    if args.preset == "synth14":
+        options = SHIPPED_CHECKPOINT_REALLOG_OPTIONS if args.data else SHIPPED_CHECKPOINT_OPTIONS
+        config = PlannerConfig(**options)
+    else:
+        config = PlannerConfig()
     planner = (
         TEPlanner(GameFormer().eval(), config=config)
         if args.checkpoint == RANDOM_WEIGHTS
@@ -294,6 +333,8 @@ def main(argv=None) -> None:
         f"torch threads {args.threads}, {args.runs} rounds\n"
     )
     scenes = bench_scenes()
+    if args.data:
+        scenes.update(recorded_log_scenes(args.data))
     print(format_tables(bench(scenes, planner, args.warmup, args.runs), "cpu"))
     if torch.cuda.is_available():  # the same weights on the GPU (the scorer stays on the CPU)
         on_gpu = TEPlanner(copy.deepcopy(planner.model), config=replace(config, device="cuda"))
