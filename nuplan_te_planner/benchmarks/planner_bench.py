@@ -85,7 +85,7 @@ def recorded_log_scenes(paths: List[str], frames: int = 4) -> Dict[str, Scene]:
         scenario = scenarios[0]
         every = max(scenario.duration_steps // frames, 1)
         for step in range(scenario.start_step, scenario.start_step + scenario.duration_steps, every)[:frames]:
-            scenes[f"{file_stem(path)[-14:]} @{step}"] = scenario.scene(step)
+            scenes[f"{file_stem(path)} @{step}"] = scenario.scene(step)
     return scenes
 
 
@@ -104,21 +104,27 @@ def bench(scenes: Dict[str, Scene], planner: TEPlanner, warmup: int, runs: int) 
     return samples
 
 
+def _name_width(samples: Dict[str, object]) -> int:
+    """The scene column's width: 22, or the longest scene name (recorded-log frames are named by file)."""
+    return max([22] + [len(name) for name in samples])
+
+
 def format_tables(samples: Dict[str, Dict[str, List[float]]], device: str) -> str:
     """The stage table and the metric-group table (medians [ms]; the step's p90 too)."""
     median = statistics.median
+    w = _name_width(samples)
     lines = [
-        f"{'scene (agents/lanes)':>22} {'device':>6} {'cands':>5} "
+        f"{'scene (agents/lanes)':>{w}} {'device':>6} {'cands':>5} "
         + " ".join(f"{s:>10}" for s in STAGE_COLUMNS)
         + f" {'total p90':>10}"
     ]
     for name, row in samples.items():
         cells = " ".join(f"{median(row[s]):10.1f}" for s in STAGE_COLUMNS)
-        lines.append(f"{name:>22} {device:>6} {int(row['candidates_count'][0]):>5} {cells} {_p90(row['total']):10.1f}")
+        lines.append(f"{name:>{w}} {device:>6} {int(row['candidates_count'][0]):>5} {cells} {_p90(row['total']):10.1f}")
     groups = [g.split(".", 1)[1] for g in METRIC_GROUPS]
-    lines += ["", f"{'metric groups, ms':>22} " + " ".join(f"{g:>10}" for g in groups)]
+    lines += ["", f"{'metric groups, ms':>{w}} " + " ".join(f"{g:>10}" for g in groups)]
     for name, row in samples.items():
-        lines.append(f"{name:>22} " + " ".join(f"{median(row[g]):10.1f}" for g in METRIC_GROUPS))
+        lines.append(f"{name:>{w}} " + " ".join(f"{median(row[g]):10.1f}" for g in METRIC_GROUPS))
     dense = [n for n in samples if n.startswith("city grid")]
     if dense and "traffic 20" in samples:
         ratio = median(samples[dense[0]]["total"]) / median(samples["traffic 20"]["total"])
@@ -249,8 +255,9 @@ def format_precision(samples: Dict[str, Dict[str, Dict[str, List[float]]]]) -> s
     median = statistics.median
     precisions = list(next(iter(samples.values())))
     base = precisions[0]
+    w = _name_width(samples)
     lines = [
-        f"{'scene (agents/lanes)':>22} {'precision':>9} {'model':>8} {'step':>8} {'model x':>8} {'step x':>8} "
+        f"{'scene (agents/lanes)':>{w}} {'precision':>9} {'model':>8} {'step':>8} {'model x':>8} {'step x':>8} "
         f"{'plan gap m':>10}"
     ]
     for name, rows in samples.items():
@@ -261,7 +268,7 @@ def format_precision(samples: Dict[str, Dict[str, Dict[str, List[float]]]]) -> s
             step_x = step / median(rows[base]["total"])
             gap = max(row["plan_gap_m"])
             lines.append(
-                f"{name:>22} {precision:>9} {model:8.1f} {step:8.1f} {model_x:8.2f} {step_x:8.2f} {gap:10.3f}"
+                f"{name:>{w}} {precision:>9} {model:8.1f} {step:8.1f} {model_x:8.2f} {step_x:8.2f} {gap:10.3f}"
             )
     return "\n".join(lines)
 
