@@ -359,7 +359,8 @@ class TEPlanner:
         self.config = config
         self.model = model.to(config.device).eval()
         self.model.set_gate(config.gate)
-        self._autocast_dtype = inference_autocast_dtype(config.precision, torch.device(config.device))
+        self._device = torch.device(config.device)
+        self._autocast_dtype = inference_autocast_dtype(config.precision, self._device)
         self.features = FeatureBuilder(config.features)
         self.scorer = CandidateScorer(config.scorer, config.vehicle)
         # the map geometry of recent steps (consecutive steps mostly see the same map elements)
@@ -478,7 +479,7 @@ class TEPlanner:
         report.timings_ms["features"] = (time.perf_counter() - t0) * 1000.0
         try:
             # no autograd bookkeeping (the step never backpropagates); the configured precision
-            with torch.inference_mode(), autocast(self._autocast_dtype, torch.device(self.config.device)):
+            with torch.inference_mode(), autocast(self._autocast_dtype, self._device):
                 decoder, plan = self.model(features.tensors(self.config.device))
         except Exception as error:  # any model failure falls back; the cause is logged and reported
             self._note(report, f"model failed ({type(error).__name__}: {error}); planning without it")

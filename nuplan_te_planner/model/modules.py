@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from nuplan_te_planner.model.precision import has_native_bf16
+
 #: Future horizon of GameFormer-Planner's heads: 80 steps of 0.1 s.
 FUTURE_STEPS = 80
 #: Time step of the predicted trajectories [s].
@@ -215,8 +217,6 @@ def _cpu_autocast_enabled() -> bool:
 def _cpu_lstm_in_autocast() -> bool:
     """Whether the CPU's autocast may run the LSTMs: in bfloat16, on a CPU with native bf16 kernels, without
     autograd (the planner step, validation); training steps keep them in float32, as every other CPU does."""
-    from nuplan_te_planner.model.precision import has_native_bf16
-
     try:
         dtype = torch.get_autocast_dtype("cpu")
     except AttributeError:  # torch < 2.4
