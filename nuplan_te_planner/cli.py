@@ -25,6 +25,7 @@ import logging
 import sys
 from typing import List, Optional, Tuple
 
+from nuplan_te_planner.model.precision import INFERENCE_PRECISIONS, TRAINING_PRECISIONS
 from nuplan_te_planner.runner.planners import PLANNERS
 from nuplan_te_planner.runner.simulation import CHALLENGES
 
@@ -572,7 +573,7 @@ def _add_planner_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--precision",
-        choices=["32", "bf16", "auto"],
+        choices=INFERENCE_PRECISIONS,
         default=unset,
         help="the model forward's arithmetic: 32 (float32, default), bf16 (bfloat16 autocast: about 0.6x the forward's "
         "time on CPUs with AVX512-BF16 or AMX, centimetres from float32's outputs), auto (bf16 where the device "
@@ -792,7 +793,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--decoder-levels", type=int, default=2)
     tr.add_argument("--seed", type=int, default=3407)
     tr.add_argument("--device", default="cpu", help="cpu, cuda (with torchrun: one GPU per process)")
-    tr.add_argument("--precision", default="32", choices=["32", "bf16", "fp16", "auto"], help="autocast precision")
+    tr.add_argument("--precision", default="32", choices=TRAINING_PRECISIONS, help="autocast precision")
     tr.add_argument("--dropout", type=float, default=None, help="every dropout of the model (default: its 0.1)")
     tr.add_argument("--workers", type=int, default=None, help="DataLoader worker processes (default 0)")
     tr.add_argument("--threads", type=int, default=None, help="torch threads per process (default: the cores)")
