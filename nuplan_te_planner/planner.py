@@ -52,7 +52,12 @@ from nuplan_te_planner.model.checkpoint import (
     resolve_checkpoint,
 )
 from nuplan_te_planner.model.modules import FUTURE_DT_S, FUTURE_STEPS
-from nuplan_te_planner.model.precision import INFERENCE_PRECISIONS, autocast, inference_autocast_dtype
+from nuplan_te_planner.model.precision import (
+    INFERENCE_PRECISIONS,
+    autocast,
+    autocast_weights_copy,
+    inference_autocast_dtype,
+)
 from nuplan_te_planner.sanitize import sanitize_scene
 from nuplan_te_planner.scene import Scene
 from nuplan_te_planner.scoring import (
@@ -361,6 +366,8 @@ class TEPlanner:
         self.model.set_gate(config.gate)
         self._device = torch.device(config.device)
         self._autocast_dtype = inference_autocast_dtype(config.precision, self._device)
+        # the model the step runs: this one, or its copy with the weights autocast would cast at every forward
+        self._forward_model = autocast_weights_copy(self.model, self._autocast_dtype, self._device)
         self.features = FeatureBuilder(config.features)
         self.scorer = CandidateScorer(config.scorer, config.vehicle)
         # the map geometry of recent steps (consecutive steps mostly see the same map elements)
@@ -369,6 +376,8 @@ class TEPlanner:
     def set_thresholds(self, thresholds: Optional[Tuple[float, ...]]) -> None:
         """Change the TE gate thresholds between steps (e.g. per scenario)."""
         self.model.set_thresholds(thresholds)
+        if self._forward_model is not self.model:
+            self._forward_model.set_thresholds(thresholds)
 
     # ------------------------------------------------------------------------------------------------ step
     def plan(self, scene: Scene) -> PlanResult:
@@ -480,7 +489,7 @@ class TEPlanner:
         try:
             # no autograd bookkeeping (the step never backpropagates); the configured precision
             with torch.inference_mode(), autocast(self._autocast_dtype, self._device):
-                decoder, plan = self.model(features.tensors(self.config.device))
+                decoder, plan = self._forward_model(features.tensors(self.config.device))
         except Exception as error:  # any model failure falls back; the cause is logged and reported
             self._note(report, f"model failed ({type(error).__name__}: {error}); planning without it")
             return None, features

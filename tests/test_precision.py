@@ -14,6 +14,7 @@ from nuplan_te_planner.model import precision as precision_module
 from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT
 from nuplan_te_planner.model.precision import (
     autocast,
+    autocast_weights_copy,
     has_native_bf16,
     inference_autocast_dtype,
     training_autocast_dtype,
@@ -80,3 +81,30 @@ def test_the_planner_step_runs_its_forward_in_the_configured_precision(shipped):
         plans[precision] = report.candidate_poses[report.candidate_sources.index("planner_plan")]
     difference_m = np.linalg.norm(plans["bf16"][:, :2] - plans["32"][:, :2], axis=-1)
     assert 0 < difference_m.max() < 0.5
+
+
+def test_the_weights_copy_computes_exactly_what_autocast_does_and_leaves_the_model_as_it_was(shipped):
+    shipped.set_thresholds((5.0, 4.0))  # a gate that freezes agents: the copy must take the same decisions
+    scene = traffic_scene(20, seed=1)
+    inputs = FeatureBuilder().build(scene).tensors()
+    assert autocast_weights_copy(shipped, None, CPU) is shipped  # float32: the model itself
+    reduced = autocast_weights_copy(shipped, torch.bfloat16, CPU)
+    linear_weights = [m.weight for m in reduced.modules() if isinstance(m, torch.nn.Linear)]
+    assert linear_weights and all(w.dtype == torch.bfloat16 for w in linear_weights)
+    assert all(p.dtype == torch.float32 for p in shipped.parameters())  # the original keeps its float32 weights
+    with torch.inference_mode(), autocast(torch.bfloat16, CPU):
+        expected, expected_plan = shipped(inputs)
+        got, got_plan = reduced(inputs)
+    assert torch.equal(got_plan, expected_plan)
+    for key, value in expected.items():
+        assert torch.equal(got[key], value), key
+    shipped.set_thresholds(None)
+
+
+def test_the_planner_runs_the_weights_copy_and_sets_its_thresholds_on_both(shipped):
+    planner = TEPlanner(shipped, config=PlannerConfig(precision="bf16"))
+    assert planner._forward_model is not planner.model
+    planner.set_thresholds((3.0, 2.0))
+    assert planner._forward_model.gate.config.thresholds == planner.model.gate.config.thresholds == (3.0, 2.0)
+    assert TEPlanner(shipped, config=PlannerConfig(precision="32"))._forward_model is shipped
+    shipped.set_thresholds(None)

@@ -16,11 +16,13 @@ stay as they are (a float32 model; the checkpoint's float16 values are exact in 
 from __future__ import annotations
 
 import contextlib
+import copy
 import functools
 import logging
 from typing import ContextManager, Optional
 
 import torch
+from torch import nn
 
 logger = logging.getLogger(__name__)
 
@@ -78,3 +80,29 @@ def autocast(dtype: Optional[torch.dtype], device: torch.device) -> ContextManag
     if dtype is None:
         return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=dtype)
+
+
+def autocast_weights_copy(model: nn.Module, dtype: Optional[torch.dtype], device: torch.device) -> nn.Module:
+    """``model`` itself for float32 (None); else a copy whose weights that autocast casts to ``dtype`` at every
+    forward (the linear layers' and the attention projections', and the LSTMs' where they run in ``dtype``: a GPU,
+    or a CPU with native bfloat16) are cast once. Under :func:`autocast` the copy computes exactly what ``model``
+    does (autocast's casts round to nearest, as this one) without the per-forward weight casts: ~2 ms of a
+    ~15 ms bfloat16 forward on a 2-core CPU (docs/benchmarks.md). Layer norms and embeddings stay float32."""
+    if dtype is None:
+        return model
+    lstm_in_dtype = device.type == "cuda" or (dtype == torch.bfloat16 and has_native_bf16(device))
+    reduced = copy.deepcopy(model)
+    for module in reduced.modules():
+        if isinstance(module, nn.Linear):
+            names = ("weight",)  # biases stay: a weight's product may be added to its bias outside a linear
+        elif isinstance(module, nn.MultiheadAttention):
+            names = ("in_proj_weight",)
+        elif lstm_in_dtype and isinstance(module, nn.LSTM):
+            names = tuple(name for name, _ in module.named_parameters(recurse=False) if name.startswith("weight"))
+        else:
+            continue
+        for name in names:
+            parameter = getattr(module, name)
+            if parameter is not None:
+                parameter.data = parameter.data.to(dtype)
+    return reduced

@@ -234,10 +234,13 @@ def _yield_arc_m(
     reach = (
         vehicle.width_m / 2 + 0.5 * np.hypot(forecasts.size_m[:, 0], forecasts.size_m[:, 1]) + config.corridor_margin_m
     )
-    # Only the poses that may lie within reach of the path can conflict: project those (the same result, a
-    # fraction of the work in dense traffic); the others keep s = NaN and d = inf, which never conflict.
+    # Only the poses that may lie within reach of the path and may head across it can conflict: project those (the
+    # same result, a fraction of the work in dense traffic: on a straight road, traffic along it is never projected);
+    # the others keep s = NaN and d = inf, which never conflict.
     flat = pose.reshape(-1, 3)
-    near = path.may_be_within(flat[:, :2], float(reach.max()))
+    max_offset_rad = np.deg2rad(config.yield_max_heading_offset_deg)
+    near = path.may_head_across(flat[:, 2], max_offset_rad)
+    near[near] = path.may_be_within(flat[near, :2], float(reach.max()))
     s_flat, d_flat, offset_flat = np.full(len(flat), np.nan), np.full(len(flat), np.inf), np.zeros(len(flat))
     if near.any():
         s_flat[near], d_flat[near] = path.project(flat[near, :2])
@@ -246,7 +249,7 @@ def _yield_arc_m(
     s_a, d_a, offset = (a.reshape(pose.shape[:3]) for a in (s_flat, d_flat, offset_flat))
     conflict = (
         (np.abs(d_a) < reach[:, None, None])
-        & (offset > np.deg2rad(config.yield_max_heading_offset_deg))
+        & (offset > max_offset_rad)
         & (s_a > front_m)
         & (s_a < path.length_m)
         & np.isfinite(s_a)

@@ -19,7 +19,7 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from nuplan_te_planner.angles import principal_value
+from nuplan_te_planner.angles import principal_value, wrap_angle
 from nuplan_te_planner.arrays import clamp
 from nuplan_te_planner.scene import MapContext, PolylineSet, Scene, TrafficLightStatus
 from nuplan_te_planner.scoring.geometry import box_corners
@@ -125,6 +125,18 @@ class ReferencePath:
             distance, _ = tree.query(points[finite], distance_upper_bound=radius_m + 0.5 * spacing + 1e-9)
             near[finite] = np.isfinite(distance)
         return near
+
+    def may_head_across(self, heading_rad: np.ndarray, max_offset_rad: float) -> np.ndarray:
+        """``(N,)`` bool, False only where a heading ``(N,)`` [rad] is surely within ``max_offset_rad`` (below pi / 2)
+        of the path's heading everywhere along it (a cheap filter before :meth:`project`). Conservative: the path's
+        heading at any arc lies between its lowest and highest vertex heading (:meth:`sample` interpolates them), and
+        a heading within ``max_offset_rad`` of both ends of a range no wider than twice that is within it of the
+        whole range."""
+        low, high = float(self.heading.min()), float(self.heading.max())
+        if high - low > 2.0 * max_offset_rad or max_offset_rad >= 0.5 * np.pi:
+            return np.ones(np.shape(heading_rad), dtype=bool)
+        bound = max_offset_rad - 1e-9  # rounding of the interpolated headings
+        return (np.abs(wrap_angle(heading_rad - low)) > bound) | (np.abs(wrap_angle(heading_rad - high)) > bound)
 
     @cached_property
     def segment_curvature(self) -> np.ndarray:

@@ -541,7 +541,15 @@ class CandidateScorer:
             forecasts.size_m[:, 0], forecasts.size_m[:, 1]
         )
         horizon = taus[-1] if len(taus) else 0.0
-        bound = reach[None, None, :, None] + horizon * (ego_speed[:, :, None, None] + agent_speed[None])
+        ego_heading = rollout.pose[..., 2]  # (C, T+1)
+        ego_vx, ego_vy = ego_speed * np.cos(ego_heading), ego_speed * np.sin(ego_heading)
+        agent_heading = agent_pose[..., 2]  # (T+1, A, M)
+        agent_vx, agent_vy = agent_speed * np.cos(agent_heading), agent_speed * np.sin(agent_heading)
+        closing_x = ego_vx[:, :, None, None] - agent_vx[None]  # (C, T+1, A, M) closing velocity [m/s]
+        closing_y = ego_vy[:, :, None, None] - agent_vy[None]
+        # The bounding circles can meet within the horizon only where the centres are no farther apart than the
+        # reach plus what the closing speed covers in it (traffic along the ego's lane at its speed never is).
+        bound = reach[None, None, :, None] + horizon * np.sqrt(closing_x**2 + closing_y**2) + 1e-6
         moving = ego_speed >= cfg.ttc_stopped_speed_mps
         not_collided = np.arange(t1)[None, :, None, None] < first_collision[:, None]  # (C, T+1, A, M)
         ci, ti, ai, mi = np.nonzero((center_gap2 <= bound**2) & moving[:, :, None, None] & not_collided)
@@ -553,21 +561,19 @@ class CandidateScorer:
             open_area = ~areas["in_one_lane"][ci, ti] | areas["in_intersection"][ci, ti]
             relevant = ahead | (open_area & (angle <= np.deg2rad(cfg.agent_behind_angle_deg)))
             ci, ti, ai, mi = ci[relevant], ti[relevant], ai[relevant], mi[relevant]
-            ego_dir = np.stack([np.cos(rollout.pose[ci, ti, 2]), np.sin(rollout.pose[ci, ti, 2])], -1)
-            agent_heading = agent_pose[ti, ai, mi, 2]
-            agent_dir = np.stack([np.cos(agent_heading), np.sin(agent_heading)], -1)
-            ego_velocity = ego_speed[ci, ti][:, None] * ego_dir  # (N, 2)
-            agent_velocity = agent_speed[ti, ai, mi][:, None] * agent_dir
+            ego_velocity = np.stack([ego_vx[ci, ti], ego_vy[ci, ti]], -1)  # (N, 2)
+            agent_velocity = np.stack([agent_vx[ti, ai, mi], agent_vy[ti, ai, mi]], -1)
+            pair_heading = agent_heading[ti, ai, mi]
             # Bounding-circle test at every projection time, SAT only where the circles meet.
             relative = center[ci, ti] - agent_pose[ti, ai, mi, :2]  # (N, 2)
-            closing = ego_velocity - agent_velocity  # (N, 2)
+            closing = np.stack([closing_x[ci, ti, ai, mi], closing_y[ci, ti, ai, mi]], -1)  # (N, 2)
             moved_x = relative[:, None, 0] + taus[None, :] * closing[:, None, 0]  # (N, K) relative position [m]
             moved_y = relative[:, None, 1] + taus[None, :] * closing[:, None, 1]
             ni, ki = np.nonzero(moved_x * moved_x + moved_y * moved_y <= reach[ai][:, None] ** 2)
             if len(ni):
                 agent_box = box_corners(
                     agent_pose[ti[ni], ai[ni], mi[ni], :2],
-                    agent_heading[ni],
+                    pair_heading[ni],
                     forecasts.size_m[ai[ni], 0],
                     forecasts.size_m[ai[ni], 1],
                 )
