@@ -13,16 +13,15 @@ import logging
 from collections import OrderedDict
 from dataclasses import dataclass
 from functools import cached_property
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import shapely
-from scipy.spatial import cKDTree
 
 from nuplan_te_planner.angles import principal_value, wrap_angle
 from nuplan_te_planner.arrays import clamp
 from nuplan_te_planner.scene import MapContext, PolylineSet, Scene, TrafficLightStatus
-from nuplan_te_planner.scoring.geometry import box_corners
+from nuplan_te_planner.scoring.geometry import PolylineLocator, box_corners
 
 logger = logging.getLogger(__name__)
 
@@ -95,34 +94,36 @@ class ReferencePath:
         return float(self.arc_m[-1])
 
     @cached_property
+    def locator(self) -> PolylineLocator:
+        """The path's :class:`~nuplan_te_planner.scoring.geometry.PolylineLocator` (samples
+        :data:`NEAR_PATH_SPACING_M` apart)."""
+        return PolylineLocator(self.xy, NEAR_PATH_SPACING_M)
+
+    @property
     def line(self) -> shapely.LineString:
-        return shapely.LineString(self.xy)
+        return self.locator.line
 
     def project(self, points_xy: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """Arc length and signed lateral offset (left positive) [m] of each point ``(N, 2)``."""
+        """Arc length and signed lateral offset (left positive) [m] of each point ``(N, 2)`` (shapely's
+        ``line_locate_point`` on the path; NaN for a non-finite point)."""
         points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
-        s = shapely.line_locate_point(self.line, shapely.points(points))
+        s = self.locator.locate(points)
         xy, heading = self.sample(s)
         d = -(points[:, 0] - xy[:, 0]) * np.sin(heading) + (points[:, 1] - xy[:, 1]) * np.cos(heading)
         return s, d
 
-    @cached_property
-    def _spaced_points(self) -> Tuple[cKDTree, float]:
-        """A KD-tree of points on the path at most :data:`NEAR_PATH_SPACING_M` apart, and their spacing [m]."""
-        count = max(2, int(np.ceil(self.length_m / NEAR_PATH_SPACING_M)) + 1)
-        arc = np.linspace(0.0, self.length_m, count)
-        return cKDTree(self.sample(arc)[0]), float(arc[1] - arc[0])
-
     def may_be_within(self, points_xy: np.ndarray, radius_m: float) -> np.ndarray:
         """``(N,)`` bool, False only where a point ``(N, 2)`` [m] is surely farther than ``radius_m`` from the path
         (a cheap filter before :meth:`project`; non-finite points are False). Conservative: a point within
-        ``radius_m`` is always True, since the path's nearest point lies within half a spacing of a tree point."""
+        ``radius_m`` is always True, since the path's nearest point lies within half a spacing of a sample of the
+        locator's tree."""
         points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
         finite = np.isfinite(points).all(axis=1)
         near = np.zeros(len(points), dtype=bool)
         if finite.any():
-            tree, spacing = self._spaced_points
-            distance, _ = tree.query(points[finite], distance_upper_bound=radius_m + 0.5 * spacing + 1e-9)
+            locator = self.locator
+            bound = radius_m + 0.5 * locator.spacing_m + 1e-9
+            distance, _ = locator.tree.query(points[finite], distance_upper_bound=bound)
             near[finite] = np.isfinite(distance)
         return near
 
@@ -255,6 +256,15 @@ class MapGeometry:
         ]
         return shapely.buffer(np.array(lines, dtype=object), self.config.lane_half_width_m, cap_style="flat")
 
+    def centerline_locator(self, lane: int) -> PolylineLocator:
+        """Lane ``lane``'s centre line as a :class:`~nuplan_te_planner.scoring.geometry.PolylineLocator` (built on
+        first use, then kept with the geometry: consecutive steps share it)."""
+        locator = self._centerline_locators.get(lane)
+        if locator is None:
+            count = max(int(self.centerline_counts[lane]), 2)
+            locator = self._centerline_locators[lane] = PolylineLocator(self.centerline_points[lane, :count])
+        return locator
+
     def _pad_centerlines(self, centerlines: PolylineSet) -> None:
         e = len(centerlines)
         counts = centerlines.lengths if e else np.zeros(0, np.int64)
@@ -268,6 +278,7 @@ class MapGeometry:
                 padded[:, 1] = padded[:, 0]
         self.centerline_points = _read_only(padded)
         self.centerline_counts = _read_only(np.maximum(counts, 1))
+        self._centerline_locators: Dict[int, PolylineLocator] = {}
         self.centerline_lines = _read_only(
             shapely.linestrings(centerlines.points_xy, indices=centerlines.element_index)
             if e and (counts >= 2).all()
@@ -392,14 +403,29 @@ class ScoringMap:
         self, points_xy: np.ndarray, lane_index: np.ndarray, geometries: Optional[np.ndarray] = None
     ) -> np.ndarray:
         """Arc length [m] of the closest centre-line point of lane ``lane_index[n]`` to point ``n`` (0 where -1),
-        as nuPlan's ``baseline_path.linestring.project``."""
+        as nuPlan's ``baseline_path.linestring.project``: shapely's, and for a lane of many vertices with many
+        points on it its :class:`~nuplan_te_planner.scoring.geometry.PolylineLocator` (the same result).
+
+        :param geometries: the same points as shapely Points, when the caller already has them.
+        """
         points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
         lanes = np.asarray(lane_index).reshape(-1)
-        if self.num_lanes == 0 or len(points) == 0:
-            return np.zeros(len(points))
-        geometries = shapely.points(points) if geometries is None else geometries
-        s = shapely.line_locate_point(self.centerline_lines[np.maximum(lanes, 0)], geometries)
-        return np.where(lanes >= 0, s, 0.0)
+        s = np.zeros(len(points))
+        if self.num_lanes == 0 or len(points) == 0 or not (lanes >= 0).any():
+            return s
+        segments = self.centerline_counts - 1
+        points_on = np.bincount(lanes[lanes >= 0], minlength=self.num_lanes)
+        windowed = (segments >= PolylineLocator.WINDOWED_MIN_SEGMENTS) & (
+            points_on * segments >= PolylineLocator.WINDOWED_MIN_TESTS
+        )
+        direct = (lanes >= 0) & ~windowed[np.maximum(lanes, 0)]
+        if direct.any():
+            at = shapely.points(points[direct]) if geometries is None else np.asarray(geometries).reshape(-1)[direct]
+            s[direct] = shapely.line_locate_point(self.centerline_lines[lanes[direct]], at)
+        for lane in np.flatnonzero(windowed):  # the few long lanes many points are on, each vectorised
+            on_lane = lanes == lane
+            s[on_lane] = self.geometry.centerline_locator(int(lane)).locate(points[on_lane], windowed=True)
+        return s
 
     def lane_heading_at(self, points_xy: np.ndarray, lane_index: np.ndarray) -> np.ndarray:
         """Heading [rad] of lane ``lane_index[n]``'s centre line at its point closest to point ``n``."""
