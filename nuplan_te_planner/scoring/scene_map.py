@@ -211,6 +211,8 @@ class MapGeometry:
             if len(lanes):
                 self.warnings.append(f"scene has no lane polygons: using {buffered}")
         shapely.prepare(self.lane_polygons)  # point-in-lane tests query with them (see lanes_containing)
+        # NaN bounds (an empty polygon) never hold a point
+        self.lane_bounds = _read_only(shapely.bounds(self.lane_polygons).reshape(-1, 4))
 
         drivable = _rings_to_polygons(map_context.drivable_area)
         flat = shapely.area(drivable) < MIN_POLYGON_AREA_M2
@@ -383,20 +385,23 @@ class ScoringMap:
         return self.geometry.successor_pairs
 
     # ----------------------------------------------------------------------------------------------- lanes
-    def lanes_containing(self, points_xy: np.ndarray, geometries: Optional[np.ndarray] = None) -> np.ndarray:
-        """``(N, E)`` bool: point ``n`` lies in (or on the boundary of) lane polygon ``e``.
+    def lanes_containing(self, points_xy: np.ndarray) -> np.ndarray:
+        """``(N, E)`` bool: point ``n`` lies in (or on the boundary of) lane polygon ``e`` (shapely's ``intersects``).
 
-        :param geometries: the same points as shapely Points, when the caller already has them.
-        """
+        The lanes' bounding boxes pick the candidate pairs, shapely's ``intersects_xy`` on the prepared polygons
+        decides them: no shapely Point is made (making the ~3,700 points of a step's candidates cost more than the
+        test; an STRtree of them, as before, gives the same pairs)."""
         points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
         inside = np.zeros((len(points), self.num_lanes), dtype=bool)
         if self.num_lanes == 0 or len(points) == 0:
             return inside
-        geometries = shapely.points(points) if geometries is None else geometries
-        # The (few, prepared) lane polygons query a tree of the (many) points: 4x faster than points querying the
-        # polygon tree (7.3 -> 1.4-2.0 ms for 4510 points), same result.
-        lane_idx, point_idx = shapely.STRtree(geometries).query(self.lane_polygons, predicate="intersects")
-        inside[point_idx, lane_idx] = True
+        bounds = self.geometry.lane_bounds  # (E, 4) min x, min y, max x, max y
+        x, y = points[:, 0, None], points[:, 1, None]
+        point_idx, lane_idx = np.nonzero(
+            (x >= bounds[:, 0]) & (x <= bounds[:, 2]) & (y >= bounds[:, 1]) & (y <= bounds[:, 3])
+        )
+        hit = shapely.intersects_xy(self.lane_polygons[lane_idx], points[point_idx, 0], points[point_idx, 1])
+        inside[point_idx[hit], lane_idx[hit]] = True
         return inside
 
     def arc_length_on_lanes(

@@ -45,7 +45,6 @@ from functools import lru_cache
 from typing import Dict, Optional, Tuple
 
 import numpy as np
-import shapely
 from scipy.signal import savgol_filter
 
 from nuplan_te_planner.angles import principal_value
@@ -324,8 +323,7 @@ class CandidateScorer:
         c, t = center.shape[:2]
         e = scoring_map.num_lanes
         points = np.concatenate([center[:, :, None, :], corners], axis=2).reshape(-1, 2)
-        geometries = shapely.points(points)  # built once: lanes, drivable area and arc lengths reuse them
-        inside = scoring_map.lanes_containing(points, geometries).reshape(c, t, 5, e)
+        inside = scoring_map.lanes_containing(points).reshape(c, t, 5, e)
         center_in = inside[:, :, 0]
         corner_in = inside[:, :, 1:]
         common = corner_in.all(axis=2).any(axis=-1)
@@ -340,7 +338,6 @@ class CandidateScorer:
         )
         return {
             "points": points.reshape(c, t, 5, 2),
-            "geometries": geometries.reshape(c, t, 5),
             "in_any_lane": inside.any(-1),
             "center_in": center_in,
             "in_one_lane": common | connected,
@@ -438,9 +435,7 @@ class CandidateScorer:
         check = ~corners_in_lane
         if check.any():
             far[check] = scoring_map.outside_drivable(
-                areas["points"][:, :, 1:][check],
-                self.config.drivable_area_tolerance_m,
-                areas["geometries"][:, :, 1:][check],
+                areas["points"][:, :, 1:][check], self.config.drivable_area_tolerance_m
             )
         return (~far.reshape(c, -1).any(axis=1)).astype(np.float64)
 
@@ -479,9 +474,7 @@ class CandidateScorer:
         cfg = self.config
         c, t1 = center.shape[:2]
         lane = self._assign_lanes(center, rollout.pose[..., 2], areas["center_in"], scoring_map)
-        s = scoring_map.arc_length_on_lanes(
-            center.reshape(-1, 2), lane.reshape(-1), areas["geometries"][:, :, 0].reshape(-1)
-        ).reshape(c, t1)
+        s = scoring_map.arc_length_on_lanes(center.reshape(-1, 2), lane.reshape(-1)).reshape(c, t1)
         same = (lane[:, 1:] == lane[:, :-1]) & (lane[:, 1:] >= 0)
         step = np.concatenate([np.zeros((c, 1)), np.where(same, np.diff(s, axis=1), 0.0)], axis=1)
         n = int(round(cfg.driving_direction_window_s / dt))
