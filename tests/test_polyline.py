@@ -81,3 +81,24 @@ def test_the_heading_filter_keeps_every_heading_that_is_off_the_paths_somewhere(
     if bend_rad <= 0.3:  # a straight or gently bent path: traffic along it is filtered out
         assert not kept[np.abs(np.angle(np.exp(1j * (headings - along.mean())))) < 0.5 * limit - bend_rad].any()
     assert path.may_head_across(headings, np.deg2rad(95.0)).all()  # no filter past a right angle
+
+
+def test_boxes_apart_along_the_first_ones_axes_never_overlap_and_the_filter_catches_most_that_do_not():
+    from nuplan_te_planner.scoring.geometry import apart_along_first_axes, box_corners, polygons_overlap
+
+    rng = np.random.default_rng(3)
+    n = 20000
+    heading_a, heading_b = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
+    length_a, width_a = rng.uniform(1.0, 6.0, n), rng.uniform(0.5, 2.5, n)
+    length_b, width_b = rng.uniform(0.3, 12.0, n), rng.uniform(0.3, 2.6, n)
+    offset = rng.uniform(-9.0, 9.0, (n, 2))
+    centre_a = rng.uniform(-1e5, 1e5, (n, 2))  # at UTM-like coordinates, as recorded logs are
+    overlap = polygons_overlap(
+        box_corners(centre_a, heading_a, length_a, width_a),
+        box_corners(centre_a + offset, heading_b, length_b, width_b),
+    )
+    apart = apart_along_first_axes(offset, heading_a, length_a, width_a, heading_b, length_b, width_b)
+    assert not (apart & overlap).any()
+    assert apart.sum() > 0.5 * (~overlap).sum()
+    touching = apart_along_first_axes(np.array([[2.0, 0.0]]), np.zeros(1), 2.0, 1.0, np.zeros(1), 2.0, 1.0)
+    assert not touching[0]  # boxes that touch are left to the full test, which counts them as overlapping

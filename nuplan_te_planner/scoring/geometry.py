@@ -52,6 +52,31 @@ def _projected_span(ax: np.ndarray, ay: np.ndarray, corners: np.ndarray):
     return low, high
 
 
+def apart_along_first_axes(
+    offset_xy: np.ndarray,
+    heading_a: np.ndarray,
+    length_a: np.ndarray,
+    width_a: np.ndarray,
+    heading_b: np.ndarray,
+    length_b: np.ndarray,
+    width_b: np.ndarray,
+) -> np.ndarray:
+    """``(...)`` bool: boxes ``a`` and ``b`` (centre of ``b`` at ``offset_xy (..., 2)`` [m] from ``a``'s) are apart
+    along one of ``a``'s own two axes: two of :func:`polygons_overlap`'s four separating-axis tests, from the centres
+    and headings alone (a cheap filter before it: True only where it finds no overlap; a margin of 1 um keeps
+    touching boxes, which overlap, on the full test)."""
+    turned = np.asarray(heading_b) - np.asarray(heading_a)
+    turned_cos, turned_sin = np.abs(np.cos(turned)), np.abs(np.sin(turned))
+    half_lb, half_wb = 0.5 * np.asarray(length_b), 0.5 * np.asarray(width_b)
+    reach_along = 0.5 * np.asarray(length_a) + half_lb * turned_cos + half_wb * turned_sin
+    reach_across = 0.5 * np.asarray(width_a) + half_lb * turned_sin + half_wb * turned_cos
+    cos_a, sin_a = np.cos(heading_a), np.sin(heading_a)
+    dx, dy = offset_xy[..., 0], offset_xy[..., 1]
+    along = np.abs(dx * cos_a + dy * sin_a)
+    across = np.abs(dy * cos_a - dx * sin_a)
+    return (along > reach_along + 1e-6) | (across > reach_across + 1e-6)
+
+
 def segment_as_polygon(start_xy: np.ndarray, end_xy: np.ndarray) -> np.ndarray:
     """A segment as the degenerate quadrilateral ``(..., 4, 2)`` that :func:`polygons_overlap` accepts."""
     return np.stack([start_xy, end_xy, end_xy, start_xy], axis=-2)

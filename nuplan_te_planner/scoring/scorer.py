@@ -51,7 +51,13 @@ from nuplan_te_planner.angles import principal_value
 from nuplan_te_planner.control import PACIFICA, Rollout, VehicleParameters
 from nuplan_te_planner.scene import AgentType, EgoHistory
 from nuplan_te_planner.scoring.forecasts import AgentForecasts
-from nuplan_te_planner.scoring.geometry import box_corners, polygons_overlap, relative_angle, segment_as_polygon
+from nuplan_te_planner.scoring.geometry import (
+    apart_along_first_axes,
+    box_corners,
+    polygons_overlap,
+    relative_angle,
+    segment_as_polygon,
+)
 from nuplan_te_planner.scoring.scene_map import ScoringMap
 from nuplan_te_planner.timing import timed
 
@@ -563,6 +569,20 @@ class CandidateScorer:
             moved_x = relative[:, None, 0] + taus[None, :] * closing[:, None, 0]  # (N, K) relative position [m]
             moved_y = relative[:, None, 1] + taus[None, :] * closing[:, None, 1]
             ni, ki = np.nonzero(moved_x * moved_x + moved_y * moved_y <= reach[ai][:, None] ** 2)
+            if len(ni):
+                # the boxes only translate over the projection times: a pair apart along one of the ego's own
+                # axes (a car beside it in the next lane) cannot overlap; only the rest take the full test
+                pair_ego_heading = rollout.pose[ci[ni], ti[ni], 2]
+                apart = apart_along_first_axes(
+                    np.stack([-moved_x[ni, ki], -moved_y[ni, ki]], -1),
+                    pair_ego_heading,
+                    self.vehicle.length_m,
+                    self.vehicle.width_m,
+                    pair_heading[ni],
+                    forecasts.size_m[ai[ni], 0],
+                    forecasts.size_m[ai[ni], 1],
+                )
+                ni, ki = ni[~apart], ki[~apart]
             if len(ni):
                 agent_box = box_corners(
                     agent_pose[ti[ni], ai[ni], mi[ni], :2],
