@@ -86,8 +86,9 @@ def autocast_weights_copy(model: nn.Module, dtype: Optional[torch.dtype], device
     """``model`` itself for float32 (None); else a copy whose weights that autocast casts to ``dtype`` at every
     forward (the linear layers' and the attention projections', and the LSTMs' where they run in ``dtype``: a GPU,
     or a CPU with native bfloat16) are cast once. Under :func:`autocast` the copy computes exactly what ``model``
-    does (autocast's casts round to nearest, as this one) without the per-forward weight casts: ~2 ms of a
-    ~15 ms bfloat16 forward on a 2-core CPU (docs/benchmarks.md). Layer norms and embeddings stay float32."""
+    does (autocast's casts round to nearest, as this one) without the per-forward weight casts (~0.5 ms of a
+    ~17 ms bfloat16 forward on a dense recorded scene, docs/benchmarks.md); biases, layer norms and embeddings stay
+    float32 (a product added to its bias outside a linear rounds as under autocast)."""
     if dtype is None:
         return model
     lstm_in_dtype = device.type == "cuda" or (dtype == torch.bfloat16 and has_native_bf16(device))
