@@ -1,5 +1,5 @@
-"""The scorer's polyline queries: the nearest-point arc is shapely's, and the cheap filters before it drop nothing
-that could count."""
+"""The scorer's geometric queries: the nearest-point arc and the point-in-lane test are shapely's, and the cheap
+filters before them drop nothing that could count."""
 
 from __future__ import annotations
 
@@ -102,3 +102,23 @@ def test_boxes_apart_along_the_first_ones_axes_never_overlap_and_the_filter_catc
     assert apart.sum() > 0.5 * (~overlap).sum()
     touching = apart_along_first_axes(np.array([[2.0, 0.0]]), np.zeros(1), 2.0, 1.0, np.zeros(1), 2.0, 1.0)
     assert not touching[0]  # boxes that touch are left to the full test, which counts them as overlapping
+
+
+def test_the_point_in_lane_test_is_shapelys_intersects():
+    from nuplan_te_planner.scenarios import traffic_scene
+    from nuplan_te_planner.scoring.scene_map import ScoringMap
+
+    scene = traffic_scene(20, seed=1)
+    scoring_map = ScoringMap(scene)
+    rng = np.random.default_rng(4)
+    points = rng.uniform(scene.ego.current_pose[:2] - 80.0, scene.ego.current_pose[:2] + 80.0, (6000, 2))
+    points[:2] = [np.nan, 0.0], [0.0, np.inf]
+    expected = np.zeros((len(points), scoring_map.num_lanes), dtype=bool)
+    finite = np.isfinite(points).all(axis=1)
+    lane, point = shapely.STRtree(shapely.points(points[finite])).query(
+        scoring_map.lane_polygons, predicate="intersects"
+    )
+    expected[np.flatnonzero(finite)[point], lane] = True
+    inside = scoring_map.lanes_containing(points)
+    assert inside.any() and np.array_equal(inside, expected)
+    assert not scoring_map.lanes_containing(np.full((3, 2), np.nan)).any()

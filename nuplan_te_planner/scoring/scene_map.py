@@ -395,11 +395,19 @@ class ScoringMap:
         inside = np.zeros((len(points), self.num_lanes), dtype=bool)
         if self.num_lanes == 0 or len(points) == 0:
             return inside
+        finite = np.isfinite(points).all(axis=1)
+        if not finite.any():
+            return inside
         bounds = self.geometry.lane_bounds  # (E, 4) min x, min y, max x, max y
-        x, y = points[:, 0, None], points[:, 1, None]
-        point_idx, lane_idx = np.nonzero(
-            (x >= bounds[:, 0]) & (x <= bounds[:, 2]) & (y >= bounds[:, 1]) & (y <= bounds[:, 3])
+        low, high = points[finite].min(axis=0), points[finite].max(axis=0)
+        # the lanes whose boxes meet the points' box (a large map's far lanes cost nothing), then point by lane
+        lanes = np.flatnonzero(
+            (bounds[:, 0] <= high[0]) & (bounds[:, 2] >= low[0]) & (bounds[:, 1] <= high[1]) & (bounds[:, 3] >= low[1])
         )
+        box = bounds[lanes]
+        x, y = points[:, 0, None], points[:, 1, None]
+        point_idx, near_idx = np.nonzero((x >= box[:, 0]) & (x <= box[:, 2]) & (y >= box[:, 1]) & (y <= box[:, 3]))
+        lane_idx = lanes[near_idx]
         hit = shapely.intersects_xy(self.lane_polygons[lane_idx], points[point_idx, 0], points[point_idx, 1])
         inside[point_idx[hit], lane_idx[hit]] = True
         return inside
