@@ -205,7 +205,7 @@ def _horizon_sums(n: int) -> Tuple[float, ...]:
 
 @lru_cache(maxsize=8)
 def _lateral_coefficients(n: int, dt: float, wheel_base_m: float) -> Tuple[Tuple[float, ...], ...]:
-    """The lateral model's horizon sums as polynomial coefficients (see :func:`_lateral_command`): ``sum_a`` in
+    """The lateral model's horizon sums as polynomial coefficients (see :class:`_LateralLQR`): ``sum_a`` in
     (alpha, beta), ``a_times_b_before`` and ``gain_e`` in (alpha^2, alpha beta, beta^2), ``gain_psi`` in (alpha,
     beta)."""
     s0, s1, s2, st1, skt1, st2, skt2 = _horizon_sums(n)
@@ -231,46 +231,67 @@ def _curvature_weights(n: int) -> np.ndarray:
     return weights
 
 
-def _lateral_command(
-    lateral_error: np.ndarray,
-    heading_error: np.ndarray,
-    steering: np.ndarray,
-    velocity0: np.ndarray,
-    acceleration_cmd: np.ndarray,
-    curvature_moments: np.ndarray,
-    config: LQRConfig,
-    wheel_base_m: float,
-) -> np.ndarray:
-    """Steering-rate command of nuPlan's lateral LQR, ``(C,)``, with the N-step affine model in closed form.
+class _LateralLQR:
+    """nuPlan's lateral LQR for ``C`` candidates: :meth:`command` is its steering-rate command with the N-step affine
+    model in closed form.
 
     nuPlan multiplies N per-step matrices; per step k the model is e' = e + a_k psi, psi' = psi + b_k delta + h_k,
     delta' = delta + dt u with a_k = v_k dt, b_k = a_k / L, h_k = -a_k kappa_k and v_k = v_0 + accel dt k, so
     a_k = alpha + beta k is linear in k: every sum is a polynomial in alpha and beta, with the horizon sums
     (:func:`_lateral_coefficients`) and, for the curvature terms, the ``(5, C)`` curvature moments of the window
     (:func:`_curvature_weights`) as coefficients.
+
+    The constants are held as arrays of the candidates' shape: :meth:`command` runs at every tracker step, and numpy
+    applies a Python float to a small array about twice as slowly as an array (numpy 1.23); the values, and so the
+    results, are the same.
     """
-    dt = config.discretization_time_s
-    n = config.tracking_horizon
-    alpha = velocity0 * dt
-    beta = acceleration_cmd * dt * dt
-    aa, ab, bb = alpha * alpha, alpha * beta, beta * beta
-    (s0, s1), (b_aa, b_ab, b_bb), (e_aa, e_ab, e_bb), (p_a, p_b) = _lateral_coefficients(n, dt, wheel_base_m)
-    sum_a = alpha * s0 + beta * s1
-    a_times_b_before = aa * b_aa + ab * b_ab + bb * b_bb
-    gain_e = aa * e_aa + ab * e_ab + bb * e_bb
-    gain_psi = alpha * p_a + beta * p_b
-    # sum_k h_k = -sum_k a_k kappa_k and sum_k h_k sum_{j>k} a_j, from the curvature moments
-    m0, m1, m2, m3, m4 = curvature_moments
-    h_sum = -(alpha * m0 + beta * m1)
-    a_times_h_before = -(aa * m2 + ab * m3 + bb * m4)
-    free_e = lateral_error + heading_error * sum_a + steering * a_times_b_before + a_times_h_before
-    free_psi = principal_value(heading_error + steering * sum_a * (1.0 / wheel_base_m) + h_sum)
-    free_delta = principal_value(steering)
-    gain_delta = n * dt
-    q_e, q_psi, q_delta = config.q_lateral
-    numerator = q_e * gain_e * free_e + q_psi * gain_psi * free_psi + q_delta * gain_delta * free_delta
-    denominator = q_e * gain_e**2 + q_psi * gain_psi**2 + (q_delta * gain_delta**2 + config.r_lateral)
-    return -numerator / denominator
+
+    def __init__(self, candidates: int, config: LQRConfig, wheel_base_m: float) -> None:
+        dt = config.discretization_time_s
+        n = config.tracking_horizon
+        q_e, q_psi, q_delta = config.q_lateral
+        gain_delta = n * dt
+        sum_a, a_times_b, gain_e, gain_psi = (
+            tuple(np.full(candidates, value) for value in group) for group in _lateral_coefficients(n, dt, wheel_base_m)
+        )
+        (self.s0, self.s1), (self.b_aa, self.b_ab, self.b_bb) = sum_a, a_times_b
+        (self.e_aa, self.e_ab, self.e_bb), (self.p_a, self.p_b) = gain_e, gain_psi
+        self.dt, self.inv_wheel_base, self.q_e, self.q_psi = (
+            np.full(candidates, value) for value in (dt, 1.0 / wheel_base_m, q_e, q_psi)
+        )
+        self.q_gain_delta = np.full(candidates, q_delta * gain_delta)
+        self.delta_denominator = np.full(candidates, q_delta * gain_delta**2 + config.r_lateral)
+
+    def command(
+        self,
+        lateral_error: np.ndarray,
+        heading_error: np.ndarray,
+        steering: np.ndarray,
+        velocity0: np.ndarray,
+        acceleration_cmd: np.ndarray,
+        curvature_moments: np.ndarray,
+    ) -> np.ndarray:
+        """``(C,)`` steering-rate commands [rad/s] from the ``(C,)`` errors [m, rad], steering angles [rad], speeds
+        [m/s] and acceleration commands [m/s^2], and the ``(5, C)`` curvature moments of the window."""
+        dt = self.dt
+        alpha = velocity0 * dt
+        beta = acceleration_cmd * dt * dt
+        aa, ab, bb = alpha * alpha, alpha * beta, beta * beta
+        sum_a = alpha * self.s0 + beta * self.s1
+        a_times_b_before = aa * self.b_aa + ab * self.b_ab + bb * self.b_bb
+        gain_e = aa * self.e_aa + ab * self.e_ab + bb * self.e_bb
+        gain_psi = alpha * self.p_a + beta * self.p_b
+        # sum_k h_k = -sum_k a_k kappa_k and sum_k h_k sum_{j>k} a_j, from the curvature moments
+        m0, m1, m2, m3, m4 = curvature_moments
+        h_sum = -(alpha * m0 + beta * m1)
+        a_times_h_before = -(aa * m2 + ab * m3 + bb * m4)
+        free_e = lateral_error + heading_error * sum_a + steering * a_times_b_before + a_times_h_before
+        free_psi = principal_value(heading_error + steering * sum_a * self.inv_wheel_base + h_sum)
+        free_delta = principal_value(steering)
+        q_e, q_psi = self.q_e, self.q_psi
+        numerator = q_e * gain_e * free_e + q_psi * gain_psi * free_psi + self.q_gain_delta * free_delta
+        denominator = q_e * gain_e**2 + q_psi * gain_psi**2 + self.delta_denominator
+        return -numerator / denominator
 
 
 def simulate_tracking(
@@ -320,16 +341,22 @@ def simulate_tracking(
     curvature_windows = np.transpose(curvature_profile[:, windows], (1, 0, 2))  # (H, C, N)
     curvature_moments = np.ascontiguousarray(np.moveaxis(curvature_windows @ _curvature_weights(horizon), 2, 1))
     b_long = horizon * dt
-    long_gain = b_long * lqr.q_longitudinal
-    long_denominator = b_long * b_long * lqr.q_longitudinal + lqr.r_longitudinal
-    stop_speed = lqr.stopping_velocity_mps
+    # The loop's constants as arrays of the candidates' shape (see _LateralLQR: the same values, fewer slow calls).
+    long_gain = np.full(c, b_long * lqr.q_longitudinal)
+    long_denominator = np.full(c, b_long * b_long * lqr.q_longitudinal + lqr.r_longitudinal)
+    stop_speed = np.full(c, lqr.stopping_velocity_mps)
+    step_s, accel_gain, steer_gain = (np.full(c, value) for value in (dt, accel_gain, steer_gain))
+    wheel_base_m, min_steer, max_steer = (np.full(c, value) for value in (wheel_base, -max_steer, max_steer))
+    lateral_lqr = _LateralLQR(c, lqr, wheel_base)
+    # The bicycle's yaw rate from the current speed and steering angle (the one it turns at in the next step).
+    kinematic_yaw_rate = speed * np.tan(steer) / wheel_base_m
     for i in range(steps):
         reference_speed = reference_speeds[i]
         lateral_error = (y - ref_y[i]) * ref_cos[i] - (x - ref_x[i]) * ref_sin[i]
         heading_error = principal_value(heading - ref_heading[i])
         accel_cmd = -(long_gain * (speed - reference_speed)) / long_denominator
-        steer_rate_cmd = _lateral_command(
-            lateral_error, heading_error, steer, speed, accel_cmd, curvature_moments[i], lqr, wheel_base
+        steer_rate_cmd = lateral_lqr.command(
+            lateral_error, heading_error, steer, speed, accel_cmd, curvature_moments[i]
         )
         stopping = (reference_speed <= stop_speed) & (speed <= stop_speed)
         if stopping.any():
@@ -338,15 +365,15 @@ def simulate_tracking(
 
         # Kinematic bicycle: first-order lags, then Euler integration from the old pose, speed and steering angle.
         new_accel = accel + accel_gain * (accel_cmd - accel)
-        steer_rate = (steer + steer_gain * (dt * steer_rate_cmd) - steer) / dt
-        x = x + speed * np.cos(heading) * dt
-        y = y + speed * np.sin(heading) * dt
-        heading = principal_value(heading + speed * np.tan(steer) / wheel_base * dt)
-        speed = speed + new_accel * dt
-        steer = clamp(steer + steer_rate * dt, -max_steer, max_steer)
-        new_yaw_rate = speed * np.tan(steer) / wheel_base
-        yaw_accel[i + 1] = (new_yaw_rate - yaw_rate) / dt
-        yaw_rate = new_yaw_rate
+        steer_rate = (steer + steer_gain * (step_s * steer_rate_cmd) - steer) / step_s
+        x = x + speed * np.cos(heading) * step_s
+        y = y + speed * np.sin(heading) * step_s
+        heading = principal_value(heading + kinematic_yaw_rate * step_s)
+        speed = speed + new_accel * step_s
+        steer = clamp(steer + steer_rate * step_s, min_steer, max_steer)
+        kinematic_yaw_rate = speed * np.tan(steer) / wheel_base_m
+        yaw_accel[i + 1] = (kinematic_yaw_rate - yaw_rate) / step_s
+        yaw_rate = kinematic_yaw_rate
         accel = new_accel
         out[:, i + 1] = x, y, heading, speed, accel, steer, yaw_rate
     out = out.transpose(0, 2, 1)  # (7, C, H + 1)

@@ -143,10 +143,15 @@ def centerline_proposals(
     # an offset d from a path of curvature k is (1 - d k) times as long as the path (longer outside a turn), so the
     # route-path arc advances by the distance over that.
     settle_m = max(config.offset_settle_s * speed0, config.offset_settle_min_m)
+    # The time loop below calls numpy ~45 times per step on arrays of P values, where a Python float operand costs
+    # as much as the arithmetic (numpy 1.23 adds a float to an array 2.4x slower than an array of the same shape):
+    # its constants are arrays of the proposals' shape, with the same values, so the results are the same.
+    zero, one, two, three, half = (np.full(p, value) for value in (0.0, 1.0, 2.0, 3.0, 0.5))
+    ego_arc, settle, blend_span = np.full(p, s0), np.full(p, settle_m), d0 - offsets
 
     def lateral_at(arc_m: np.ndarray) -> np.ndarray:
-        x = clamp((arc_m - s0) / settle_m, 0.0, 1.0)
-        return offsets + (d0 - offsets) * (1.0 - (3 * x**2 - 2 * x**3))
+        x = clamp((arc_m - ego_arc) / settle, zero, one)
+        return offsets + blend_span * (one - (three * x**2 - two * x**3))
 
     # Everything of the leaders that does not depend on the ego's state, for all steps at once: the nearest leader
     # of a proposal is the one with the smallest position (its gap is position - the proposal's front).
@@ -155,33 +160,39 @@ def centerline_proposals(
         nearest = np.argmin(position, axis=2)[..., None]
         nearest_s = np.take_along_axis(position, nearest, axis=2)[..., 0]  # (steps, P)
         nearest_v = np.take_along_axis(np.broadcast_to(lead_v, position.shape), nearest, axis=2)[..., 0]
-        has_leader = np.isfinite(nearest_s)
 
     speed_scale = np.maximum(targets, 0.1)
     curve_cap = _curve_speed_cap(path, s0, max(limit, speed0) * steps * dt + 10.0, config)
     a_max, b = config.max_acceleration_mps2, config.comfortable_deceleration_mps2
-    braking_scale = 2.0 * np.sqrt(a_max * b)
+    min_speed_scale, min_gap_divisor = np.full(p, 0.1), np.full(p, 0.1)
+    step_s, accel_max = np.full(p, dt), np.full(p, a_max)
+    accel_min = np.full(p, -config.max_deceleration_mps2)
+    front_m, min_gap = np.full(p, vehicle.front_length_m), np.full(p, config.min_gap_m)
+    headway = np.full(p, config.time_headway_s)
+    braking_scale = np.full(p, 2.0 * np.sqrt(a_max * b))
+    exponent = config.acceleration_exponent
+    curvature = path.curvature
     s = np.full(p, s0)
     v = np.full(p, speed0)
     s_hist = np.empty((steps + 1, p))
     s_hist[0] = s
     braking_free = -config.stop_deceleration_mps2 / a_max if stopping.any() else None
     for k in range(steps):
-        scale = speed_scale if curve_cap is None else np.minimum(speed_scale, np.maximum(curve_cap(s), 0.1))
-        free = 1.0 - (v / scale) ** config.acceleration_exponent
+        scale = speed_scale if curve_cap is None else np.minimum(speed_scale, np.maximum(curve_cap(s), min_speed_scale))
+        free = one - (v / scale) ** exponent
         if braking_free is not None:
-            free = np.where(stopping, braking_free, free)
+            free[stopping] = braking_free
         if lead_s.shape[1]:
-            gap = nearest_s[k] - (s + vehicle.front_length_m)
-            g = np.maximum(gap, 0.1)
-            desired = config.min_gap_m + v * config.time_headway_s + v * (v - nearest_v[k]) / braking_scale
-            interaction = np.where(has_leader[k], (np.maximum(desired, 0.0) / g) ** 2, 0.0)
+            g = np.maximum(nearest_s[k] - (s + front_m), min_gap_divisor)
+            desired = min_gap + v * headway + v * (v - nearest_v[k]) / braking_scale
+            # without a leader the gap is inf and this is 0 (what a mask by has_leader would give)
+            interaction = (np.maximum(desired, zero) / g) ** 2
+            accel = clamp(accel_max * (free - interaction), accel_min, accel_max)
         else:
-            interaction = 0.0
-        accel = clamp(a_max * (free - interaction), -config.max_deceleration_mps2, a_max)
-        v_next = np.maximum(v + accel * dt, 0.0)
-        stretch = 1.0 - lateral_at(s) * path.curvature(s)
-        s = s + 0.5 * (v + v_next) * dt / clamp(stretch, 0.5, 2.0)
+            accel = clamp(accel_max * free, accel_min, accel_max)
+        v_next = np.maximum(v + accel * step_s, zero)
+        stretch = one - lateral_at(s) * curvature(s)
+        s = s + half * (v + v_next) * step_s / clamp(stretch, half, two)
         v = v_next
         s_hist[k + 1] = s
     s_hist = s_hist.T

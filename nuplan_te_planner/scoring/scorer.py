@@ -456,12 +456,13 @@ class CandidateScorer:
         pairs = scoring_map.successor_pairs()
         succ[pairs[:, 0], pairs[:, 1]] = True
         rows = np.arange(c)
+        in_any_lane = center_in.any(axis=2)  # (C, T + 1)
         for k in range(t1):
             inside = center_in[:, k]
             previous = lane[:, k - 1] if k else np.full(c, -1)
             keep = (previous >= 0) & inside[rows, np.maximum(previous, 0)]
             chosen = np.where(keep, previous, -1)
-            need = np.flatnonzero(~keep & inside.any(axis=1))
+            need = np.flatnonzero(~keep & in_any_lane[:, k])
             if len(need):
                 ri, li = np.nonzero(inside[need])
                 point_rows = need[ri]
