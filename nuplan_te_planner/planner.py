@@ -92,6 +92,9 @@ SHIPPED_CHECKPOINT_OPTIONS: Dict[str, object] = {
     "forecast_mode": "hedged",
     "candidate_sources": ("planner_plan", "centerline"),
     "hybrid_horizon_s": 2.0,
+    # bfloat16 where the hardware has it: measured with this checkpoint, the step's forward in ~0.6x the time and
+    # the scores of float32 (docs/results.md); another checkpoint's presets stay float32 until measured so
+    "precision": "auto",
 }
 #: The same options with the gate calibrated on frames of recorded logs (the ``te_gameformer_reallogs`` preset,
 #: ``--preset reallogs``, ``make reallogs``): a split's own thresholds, as the paper calibrates them per split.

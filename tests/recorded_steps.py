@@ -34,7 +34,8 @@ def settings() -> Dict[str, Dict[str, object]]:
     from nuplan_te_planner.planner import SHIPPED_CHECKPOINT_OPTIONS
 
     return {
-        "synth14_preset": dict(SHIPPED_CHECKPOINT_OPTIONS),
+        # in float32 (the preset's "auto" is bfloat16 on CPUs that have it): the record holds on every machine
+        "synth14_preset": {**SHIPPED_CHECKPOINT_OPTIONS, "precision": "32"},
         "default": {},
     }
 

@@ -17,7 +17,7 @@ te_gameformer_synth14:
   hybrid_horizon_s: 2.0               # PDM-Hybrid's output: the winner to 2 s, then the planner head's plan (null: the winner)
   device: cpu                         # or cuda
   torch_threads: null                 # intra-op threads; null keeps torch's default
-  precision: "32"                     # the forward's arithmetic: "32" (float32) | bf16 (bfloat16 autocast: ~0.6x the forward on CPUs with AVX512-BF16 / AMX, cm from float32) | auto (bf16 where native)
+  precision: auto                     # the forward's arithmetic: auto (bfloat16 autocast where the CPU / GPU computes it natively, AVX512-BF16 or AMX: ~0.6x the forward, the shipped checkpoint's scores unchanged; float32 elsewhere) | "32" (float32) | bf16
   query_radius_m: 60.0                # lanes and crosswalks (GameFormer-Planner's map query)
   drivable_radius_m: 110.0            # drivable area and stop lines for the scorer
   repair_route: true                  # PDM-Closed's route repair at the first step (false: the route as given)
