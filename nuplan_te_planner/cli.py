@@ -393,6 +393,7 @@ def _train(args: argparse.Namespace) -> int:
             dropout=args.dropout,
             motion_prior=args.motion_prior,
             repeats=tuple(_repeat_pattern(text) for text in args.repeat),
+            mirror_probability=args.mirror,
             **{k: defaults[k] if v is None else v for k, v in workflow.items()},
         )
         out, train_dir, valid_dir, init = args.out, args.train, args.valid, args.init
@@ -780,6 +781,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="GLOB=FACTOR",
         help="draw the training samples whose name matches GLOB FACTOR times per epoch (e.g. 'nuscenes_*=4'; 0.5: "
         "a random half of them each epoch); repeatable, the first matching pattern counts, the rest once",
+    )
+    tr.add_argument(
+        "--mirror",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="mirror each drawn sample about the ego's heading (y -> -y: left-hand traffic, a left turn a right one) "
+        "with probability P (default 0: no augmentation, GameFormer-Planner's training)",
     )
     tr.add_argument("--max-steps-per-epoch", type=int, default=None)
     tr.add_argument(

@@ -207,6 +207,7 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
         line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("| ") and "---" not in line
     }
     assert {"ngsim", "nuscenes", "all"} <= set(rows)
+    assert "| plan along-path m (CV, ratio) | plan across-path m (CV, ratio) |" in table  # speed vs path
     assert main(["evaluate", "--samples", str(out / "test"), "--thresholds", "reallogs"]) == 0
     gated = capsys.readouterr().out
     assert "thresholds [135070.5312, 127436.1367]" in gated

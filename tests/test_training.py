@@ -6,13 +6,14 @@ import csv
 import json
 import math
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
 from nuplan_te_planner.cli import main
-from nuplan_te_planner.features import INPUT_NAMES, GameFormerFeatures
+from nuplan_te_planner.features import INPUT_NAMES, FeatureBuilder, GameFormerFeatures
 from nuplan_te_planner.model import GameFormer, load_gameformer
 from nuplan_te_planner.scenarios.families import generate
 from nuplan_te_planner.training import (
@@ -24,11 +25,13 @@ from nuplan_te_planner.training import (
     future_targets,
     gameformer_loss,
     imitation_loss,
+    mirror_samples,
     synth14_sample_steps,
     synth14_samples,
     train,
     write_samples,
 )
+from nuplan_te_planner.training.samples import MIRRORED_CHANNELS
 
 
 def _features(tokens):
@@ -425,6 +428,21 @@ def test_the_constant_velocity_baseline_by_hand():
     assert constant_velocity_metrics(braking, fan="speed_scaled")["predictor_ade"] < cv["predictor_ade"]
     with pytest.raises(ValueError, match="fan must be one of"):
         constant_velocity_metrics(braking, fan="fan")
+    # an ego that turns left onto the y axis at 3 m/s: the constant-velocity ego drives on along x; its error splits
+    # into a part along the logged path and one across it (the logged heading at each step)
+    arrays["ego_agent_future"][0, :, 0] = 0.0
+    arrays["ego_agent_future"][0, :, 1] = 3.0 * t
+    arrays["ego_agent_future"][0, :, 2] = math.pi / 2
+    turning = constant_velocity_metrics(SampleSet(arrays, ["hand"]))
+    mean_offset = float((3.0 * t).mean())  # CV is 3t ahead along x: across the logged path (+y) by 3t, behind by 3t
+    assert turning["planner_across_ade"] == pytest.approx(mean_offset, rel=1e-5)
+    assert turning["planner_along_ade"] == pytest.approx(mean_offset, rel=1e-5)
+    assert turning["planner_ade"] == pytest.approx(math.sqrt(2) * mean_offset, rel=1e-5)
+    arrays["ego_agent_future"][0, :, 0] = 2.0 * t  # straight ahead, slower than the plan: only along the path
+    arrays["ego_agent_future"][0, :, 1:] = 0.0
+    slower = constant_velocity_metrics(SampleSet(arrays, ["hand"]))
+    assert slower["planner_along_ade"] == pytest.approx(float(t.mean()), rel=1e-5)
+    assert slower["planner_across_ade"] == pytest.approx(0.0, abs=1e-6)
 
 
 def test_parameter_groups_give_the_heads_and_the_score_heads_their_own_rates():
@@ -440,3 +458,91 @@ def test_parameter_groups_give_the_heads_and_the_score_heads_their_own_rates():
     assert all(".score." in names[i] for i in by_scale[10.0])
     assert not any(".score." in names[i] or ".gaussian.3." in names[i] for i in by_scale[1.0])
     assert sum(len(ids) for ids in by_scale.values()) == len(names)  # every parameter once
+
+
+def _mirrored(array: np.ndarray, columns) -> np.ndarray:
+    out = np.array(array, dtype=np.float64, copy=True)
+    out[..., list(columns)] *= -1.0
+    return out
+
+
+def _mirrored_polylines(polylines):
+    return replace(polylines, points_xy=_mirrored(polylines.points_xy, [1]))
+
+
+def _mirrored_scene(scene):
+    """The scene in a mirror about the global x axis (y -> -y): every pose, velocity and map point."""
+    ego = replace(
+        scene.ego,
+        pose=_mirrored(scene.ego.pose, [1, 2]),
+        velocity_body=_mirrored(scene.ego.velocity_body, [1]),
+        acceleration_body=_mirrored(scene.ego.acceleration_body, [1]),
+        steering_angle=None if scene.ego.steering_angle is None else -np.asarray(scene.ego.steering_angle),
+    )
+    agents = replace(
+        scene.agents, pose=_mirrored(scene.agents.pose, [1, 2]), velocity=_mirrored(scene.agents.velocity, [1])
+    )
+    lanes = scene.map.lanes
+    lanes = replace(
+        lanes,
+        centerlines=_mirrored_polylines(lanes.centerlines),
+        polygons=None if lanes.polygons is None else _mirrored_polylines(lanes.polygons),
+    )
+    world = replace(
+        scene.map,
+        lanes=lanes,
+        crosswalks=_mirrored_polylines(scene.map.crosswalks),
+        drivable_area=_mirrored_polylines(scene.map.drivable_area),
+        stop_lines=_mirrored_polylines(scene.map.stop_lines),
+    )
+    return replace(scene, ego=ego, agents=agents, map=world)
+
+
+def test_a_mirrored_sample_is_the_sample_of_the_mirrored_scene():
+    scenario = generate("starting_left_turn", 1000)  # a turn, lanes and crosswalks on both sides, moving agents
+    step = 60
+    scene = scenario.scene(step)
+    # Synth14's agents drive straight and its ego has no lateral velocity: give every mirrored channel a value
+    turning = scene.agents.pose.copy()
+    turning[:, :, 2] += 0.02 * np.arange(len(turning))[:, None]  # every agent turns at 0.2 rad/s
+    ego_lateral = np.linspace(0.1, 0.3, len(scene.ego.time_s))
+    scene = replace(
+        scene,
+        agents=replace(scene.agents, pose=turning),
+        ego=replace(
+            scene.ego,
+            velocity_body=np.stack([scene.ego.velocity_body[:, 0], ego_lateral], -1),
+            acceleration_body=np.stack([scene.ego.acceleration_body[:, 0], -ego_lateral], -1),
+        ),
+    )
+    builder = FeatureBuilder()
+    features, mirrored_features = builder.build(scene), builder.build(_mirrored_scene(scene))
+    assert mirrored_features.neighbor_tokens == features.neighbor_tokens  # the same agents in the same rows
+    end = step + 1 + 80
+    agents = scenario.agents
+    futures = [
+        future_targets(f, s.ego.current_pose, pose, agents.track_tokens, agent_pose, agents.observed[step + 1 : end])
+        for f, s, pose, agent_pose in (
+            (features, scene, scenario.ego.pose[step + 1 : end], agents.pose[step + 1 : end]),
+            (
+                mirrored_features,
+                _mirrored_scene(scene),
+                _mirrored(scenario.ego.pose[step + 1 : end], [1, 2]),
+                _mirrored(agents.pose[step + 1 : end], [1, 2]),
+            ),
+        )
+    ]
+    batch = {k: torch.as_tensor(v)[None] for k, v in {**features.arrays, **futures[0]}.items()}
+    expected = {**mirrored_features.arrays, **futures[1]}
+    flipped = mirror_samples(batch, torch.tensor([True]))
+    assert set(flipped) == set(expected)
+    for key, values in flipped.items():
+        for channel in MIRRORED_CHANNELS[key]:  # every channel that changes sign holds values that do
+            assert float(batch[key][..., channel].abs().amax()) > 0.01, (key, channel)
+        np.testing.assert_allclose(values[0].numpy(), expected[key], atol=2e-4, err_msg=key)
+    kept = mirror_samples(batch, torch.tensor([False]))
+    assert all(torch.equal(kept[k], batch[k]) for k in batch)
+    twice = mirror_samples(flipped, torch.tensor([True]))
+    assert all(torch.equal(twice[k], batch[k]) for k in batch)  # an involution, bit for bit
+    with pytest.raises(KeyError, match="no mirroring rule"):
+        mirror_samples({**batch, "speed_limits": batch["ego_agent_past"]}, torch.tensor([True]))

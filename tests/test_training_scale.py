@@ -144,6 +144,25 @@ def test_a_run_with_repeat_factors_takes_the_drawn_epoch_and_resumes_exactly(sam
     assert "finite and >= 0" in capsys.readouterr().err
 
 
+def test_a_mirrored_run_resumes_exactly_and_mirrors_by_the_seed(sample_dir, tmp_path):
+    files = SampleFiles.from_directory(sample_dir, 10)
+    config = TrainConfig(epochs=2, batch_size=4, learning_rate=1e-3, seed=5, dropout=0.0, mirror_probability=0.5)
+    whole = train(files, None, str(tmp_path / "whole"), config, progress=False)
+    first = train(files, None, str(tmp_path / "pieces"), config, progress=False, stop_after_steps=4)
+    assert not first.finished
+    rest = train(files, None, str(tmp_path / "pieces"), config, progress=False, resume=True)
+    assert rest.finished and [log.train for log in rest.logs] == [log.train for log in whole.logs]
+    last = "epoch_2.pth"
+    assert _max_difference(_weights(tmp_path / "whole" / last), _weights(tmp_path / "pieces" / last)) == 0
+    plain = train(files, None, str(tmp_path / "plain"), replace(config, mirror_probability=0.0), progress=False)
+    assert _max_difference(_weights(tmp_path / "whole" / last), _weights(tmp_path / "plain" / last)) > 0
+    with pytest.raises(ValueError, match="mirror_probability="):  # mirroring changes what the run computes
+        train(files, None, str(tmp_path / "plain"), replace(config, epochs=3), progress=False, resume=True)
+    with pytest.raises(ValueError, match=r"mirror_probability must lie in \[0, 1\]"):
+        TrainConfig(mirror_probability=1.5)
+    assert plain.finished
+
+
 def test_bucketed_orders_put_samples_of_similar_size_together(sample_dir):
     sizes = torch.tensor([5, 90, 7, 88, 6, 91, 8, 85, 40, 41, 3])
     order = epoch_order(11, seed=1, epoch=1, sample_sizes=sizes, batch_size=2, bucket_batches=4)
@@ -297,7 +316,8 @@ def sample_dir_64(tmp_path_factory):
 
 
 def test_two_data_parallel_processes_end_with_the_weights_of_one_process(sample_dir_64, tmp_path):
-    """torchrun, 2 CPU processes (gloo) taking 2 x 16 of each global batch of 32, 2 steps, against 1 process."""
+    """torchrun, 2 CPU processes (gloo) taking 2 x 16 of each global batch of 32, 2 steps, against 1 process (half
+    of the samples mirrored)."""
     common = [
         "--train",
         sample_dir_64,
@@ -313,6 +333,8 @@ def test_two_data_parallel_processes_end_with_the_weights_of_one_process(sample_
         "0",
         "--bucket-batches",  # both processes compute the sample sizes of a fresh run directory; the main one keeps them
         "2",
+        "--mirror",  # each process mirrors its share of the global batch's draw
+        "0.5",
         "--quiet",
     ]
     one, two = str(tmp_path / "one"), str(tmp_path / "two")

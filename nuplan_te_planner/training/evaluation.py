@@ -24,6 +24,8 @@ from nuplan_te_planner.training.trainer import constant_velocity_metrics, evalua
 COLUMNS = (
     ("planner_ade", "plan ADE"),
     ("planner_fde", "plan FDE"),
+    ("planner_along_ade", "plan along-path"),
+    ("planner_across_ade", "plan across-path"),
     ("predictor_ade", "best-of-6 ADE"),
     ("predictor_fde", "best-of-6 FDE"),
     ("predictor_miss_rate", "miss rate"),

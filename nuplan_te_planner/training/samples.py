@@ -39,6 +39,7 @@ from tqdm import tqdm
 from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES, FeatureBuilder, GameFormerFeatures
 from nuplan_te_planner.features.gameformer import to_ego_frame
+from nuplan_te_planner.features.layout import EgoFeature, LaneFeature, NeighborFeature, PolylineFeature
 from nuplan_te_planner.scenarios.scenario import Scenario
 
 #: Future horizon of the targets: 80 steps of 0.1 s (the model's heads).
@@ -255,6 +256,52 @@ def write_samples(samples: Iterable[TrainingSample], directory: str) -> List[str
 _KEY_OF = {**FILE_KEY_OF_INPUT, **{k: k for k in TARGET_KEYS}}
 #: The keys of a sample read (:func:`read_sample`, :class:`SampleSet`, :class:`SampleFiles`).
 SAMPLE_KEYS = tuple(_KEY_OF) + (EGO_VALID_KEY,)
+
+
+#: Per sample key, the channels (last axis) that change sign when a sample is mirrored about the ego's x axis (the
+#: current heading): lateral positions, headings, lateral velocities and accelerations, yaw rates.
+MIRRORED_CHANNELS: Dict[str, Tuple[int, ...]] = {
+    "ego_agent_past": (EgoFeature.Y, EgoFeature.HEADING, EgoFeature.VY, EgoFeature.AY),
+    "neighbor_agents_past": (
+        NeighborFeature.Y,
+        NeighborFeature.HEADING,
+        NeighborFeature.VY,
+        NeighborFeature.YAW_RATE,
+    ),
+    "map_lanes": (LaneFeature.Y, LaneFeature.HEADING),
+    "map_crosswalks": (PolylineFeature.Y, PolylineFeature.HEADING),
+    "route_lanes": (PolylineFeature.Y, PolylineFeature.HEADING),
+    "ego_agent_future": (1, 2),
+    "neighbor_agents_future": (1, 2),
+    EGO_VALID_KEY: (),
+}
+
+
+def mirror_samples(batch: Mapping[str, torch.Tensor], flags: torch.Tensor) -> Dict[str, torch.Tensor]:
+    """The batch with the samples where ``flags`` ``(B,)`` is True mirrored about the ego's x axis (y -> -y in the
+    ego frame), the world seen in a mirror: every lateral position, heading, lateral velocity and acceleration and
+    yaw rate changes sign (:data:`MIRRORED_CHANNELS`), everything else (x, speeds along the heading, sizes, types,
+    traffic lights, the ordering of agents and map elements, the padding's zeros) stays. A training augmentation:
+    right-hand traffic becomes left-hand traffic and a left turn a right one, as in the mirrored scene's features
+    (``tests/test_training.py`` builds them); mirroring twice gives the batch back.
+
+    :raises KeyError: for a key without a mirroring rule (a new input must say how it mirrors).
+    """
+    unknown = sorted(set(batch) - set(MIRRORED_CHANNELS))
+    if unknown:
+        raise KeyError(f"no mirroring rule for {unknown}")
+    flags = flags.to(torch.bool)
+    out = {}
+    for key, values in batch.items():
+        channels = list(MIRRORED_CHANNELS[key])
+        if not channels or not bool(flags.any()):
+            out[key] = values
+            continue
+        sign = torch.ones(values.shape[-1], dtype=values.dtype, device=values.device)
+        sign[channels] = -1.0
+        rows = flags.to(values.device).view(-1, *([1] * (values.dim() - 1)))
+        out[key] = torch.where(rows, values * sign, values)
+    return out
 
 
 def sample_paths(directory: str) -> List[str]:

@@ -63,7 +63,7 @@ from nuplan_te_planner.training.loss import (
     last_valid_step,
     observed_mask,
 )
-from nuplan_te_planner.training.samples import EGO_VALID_KEY, iterate_batches, sample_token_counts
+from nuplan_te_planner.training.samples import EGO_VALID_KEY, iterate_batches, mirror_samples, sample_token_counts
 
 logger = logging.getLogger(__name__)
 
@@ -73,6 +73,8 @@ STATE_FILE = "train_state.pt"
 #: A neighbour's best mode misses when its final error exceeds this [m] (the miss rate of motion forecasting).
 MISS_THRESHOLD_M = 2.0
 _STATE_FORMAT = 1
+#: The last key of the mirror draws' seed sequence (the epoch orders use (seed, epoch) and (seed, epoch, window)).
+_MIRROR_STREAM = 7919
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,9 @@ class TrainConfig:
     # (glob, factor) pairs: samples whose name matches the glob are drawn factor times per epoch (the first matching
     # pattern counts; others once), :func:`sample_repeats`; () draws every sample once, GameFormer-Planner's epoch
     repeats: Tuple[Tuple[str, float], ...] = ()
+    # each drawn sample is mirrored about the ego's x axis (:func:`mirror_samples`) with this probability, seeded by
+    # (seed, epoch, step) so that a resumed run mirrors the same samples; 0: no augmentation, GameFormer-Planner's
+    mirror_probability: float = 0.0
 
     def __post_init__(self) -> None:
         if self.precision not in TRAINING_PRECISIONS:
@@ -125,6 +130,8 @@ class TrainConfig:
         if any(not math.isfinite(factor) or factor < 0 for _, factor in repeats):
             raise ValueError(f"repeat factors must be finite and >= 0, got {repeats}")
         object.__setattr__(self, "repeats", repeats)
+        if not 0.0 <= self.mirror_probability <= 1.0:
+            raise ValueError(f"mirror_probability must lie in [0, 1], got {self.mirror_probability}")
 
 
 @dataclass
@@ -394,9 +401,11 @@ def motion_metrics(
     likely: Optional[torch.Tensor] = None,
     neighbor_current: Optional[torch.Tensor] = None,
 ) -> Dict[str, float]:
-    """Planner ADE/FDE/AHE/FHE of ``plan (B, T, 3)``; predictor ADE/FDE and misses of the neighbours' best modes; with
-    the raw ``(B, T, 2)`` plan ``controls``, ``plan_clamped``: the share of control values beyond the dynamics layer's
-    clamp.
+    """Planner ADE/FDE/AHE/FHE of ``plan (B, T, 3)`` and its mean error along / across the logged path
+    (``planner_along_ade`` / ``planner_across_ade``: the components of the position error on the logged heading and
+    its normal, absolute, m: a plan at the wrong speed errs along, one on the wrong path across); predictor ADE/FDE
+    and misses of the neighbours' best modes; with the raw ``(B, T, 2)`` plan ``controls``, ``plan_clamped``: the
+    share of control values beyond the dynamics layer's clamp.
 
     :param ego_future_valid: ``(B, T)`` where the ego's future is logged (default everywhere): the plan's errors
         are averaged over those steps, its final errors taken at the last of them.
@@ -413,6 +422,14 @@ def motion_metrics(
     heading_error = wrap_angle(plan[..., 2] - ego_future[..., 2]).abs()
     plan_ade, plan_fde, planned = _masked_errors(plan_error, ego_future_valid)
     plan_ahe, plan_fhe, _ = _masked_errors(heading_error, ego_future_valid)
+    # the position error split along and across the logged path: its components on the logged heading's unit
+    # vector and normal at each step (speed vs path)
+    logged_heading = ego_future[..., 2].float()
+    offset = plan[..., :2] - ego_future[..., :2]
+    along = (offset[..., 0] * torch.cos(logged_heading) + offset[..., 1] * torch.sin(logged_heading)).abs()
+    across = (offset[..., 1] * torch.cos(logged_heading) - offset[..., 0] * torch.sin(logged_heading)).abs()
+    plan_along, _, _ = _masked_errors(along, ego_future_valid)
+    plan_across, _, _ = _masked_errors(across, ego_future_valid)
     b, n = best.shape
     truth = neighbor_future[:, : n - 1]
     observed = observed_mask(truth)
@@ -423,6 +440,8 @@ def motion_metrics(
         "planner_fde": float((plan_fde * planned).sum()),
         "planner_ahe": float((plan_ahe * planned).sum()),
         "planner_fhe": float((plan_fhe * planned).sum()),
+        "planner_along_ade": float((plan_along * planned).sum()),
+        "planner_across_ade": float((plan_across * planned).sum()),
         "planner_n": float(planned.sum()),
     }
     groups = {"": torch.ones_like(final)}
@@ -462,8 +481,9 @@ PREDICTOR_GROUPS = ("predictor_", "predictor_moving_", "predictor_likely_", "pre
 def _pool(total: Dict[str, float]) -> Dict[str, float]:
     """Summed :func:`motion_metrics` (and ``loss`` / ``loss_n``) -> the means."""
     out = {"loss": total["loss"] / max(total["loss_n"], 1.0)} if "loss" in total else {}
-    for name in ("planner_ade", "planner_fde", "planner_ahe", "planner_fhe"):
-        out[name] = total[name] / max(total["planner_n"], 1.0)
+    for name in ("planner_ade", "planner_fde", "planner_ahe", "planner_fhe", "planner_along_ade", "planner_across_ade"):
+        if name in total:  # the along / across split: not in the sums of runs logged before it
+            out[name] = total[name] / max(total["planner_n"], 1.0)
     for name in PREDICTOR_GROUPS:
         if f"{name}ade_n" not in total:
             continue
@@ -982,6 +1002,8 @@ class Trainer:
         config, run = self.config, self.run
         step = run.step_in_epoch
         global_size = len(sampler.global_batch(step))
+        if config.mirror_probability > 0.0:
+            batch = mirror_samples(batch, self.mirror_flags(run.epoch, step, global_size))
         batch = _to_device(batch, self.device)
         with autocast(self.dtype, self.device):
             terms, plan, last, best, outputs = _step(
@@ -1019,6 +1041,14 @@ class Trainer:
         run.step += 1
         run.samples += global_size
         return loss
+
+    def mirror_flags(self, epoch: int, step: int, global_size: int) -> torch.Tensor:
+        """Which of this process's samples of global batch ``step`` of ``epoch`` are mirrored: a draw per sample of the
+        global batch from ``(seed, epoch, step)`` alone (the same for any number of processes and after a resume),
+        this process's share of it."""
+        draw = torch.rand(global_size, generator=_generator(self.config.seed, epoch, step, _MIRROR_STREAM))
+        flags = draw < self.config.mirror_probability
+        return torch.tensor_split(flags, self.processes.world_size)[self.processes.rank]
 
     def end_epoch(self) -> None:
         """The finished epoch's pooled training metrics, its validation, ``epoch_<k>.pth`` / ``best.pth`` and its
