@@ -335,6 +335,19 @@ def _repeat_pattern(text: str) -> Tuple[str, float]:
     return pattern, value
 
 
+def _mirror_pattern(text: str) -> Tuple[str, float]:
+    """``[GLOB=]P`` of ``te-planner train --mirror`` -> (glob, probability), ``*`` without a glob; :class:`TrainConfig`
+    checks the probability."""
+    pattern, sep, chance = text.rpartition("=")
+    try:
+        value = float(chance) if not sep or pattern else None
+    except ValueError:
+        value = None
+    if value is None:
+        raise ValueError(f"--mirror takes [GLOB=]P with P in [0, 1] (e.g. 'nuscenes_*=0.5' or 0.5), got {text!r}")
+    return (pattern if sep else "*"), value
+
+
 def _train(args: argparse.Namespace) -> int:
     import json
     import os
@@ -393,7 +406,7 @@ def _train(args: argparse.Namespace) -> int:
             dropout=args.dropout,
             motion_prior=args.motion_prior,
             repeats=tuple(_repeat_pattern(text) for text in args.repeat),
-            mirror_probability=args.mirror,
+            mirrors=tuple(_mirror_pattern(text) for text in args.mirror),
             **{k: defaults[k] if v is None else v for k, v in workflow.items()},
         )
         out, train_dir, valid_dir, init = args.out, args.train, args.valid, args.init
@@ -784,11 +797,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument(
         "--mirror",
-        type=float,
-        default=0.0,
-        metavar="P",
-        help="mirror each drawn sample about the ego's heading (y -> -y: left-hand traffic, a left turn a right one) "
-        "with probability P (default 0: no augmentation, GameFormer-Planner's training)",
+        action="append",
+        default=[],
+        metavar="[GLOB=]P",
+        help="mirror each drawn sample whose name matches GLOB (default: every sample) about the ego's heading "
+        "(y -> -y: left-hand traffic, a left turn a right one) with probability P, e.g. 'nuscenes_*=0.5'; "
+        "repeatable, the first matching pattern counts, the rest are never mirrored (default: no augmentation)",
     )
     tr.add_argument("--max-steps-per-epoch", type=int, default=None)
     tr.add_argument(

@@ -23,9 +23,11 @@ from nuplan_te_planner.training import (
     SampleFiles,
     SampleSet,
     TrainConfig,
+    TrainingSample,
     epoch_draw,
     epoch_order,
     gameformer_loss,
+    mirror_samples,
     sample_repeats,
     sample_token_counts,
     synth14_samples,
@@ -144,9 +146,9 @@ def test_a_run_with_repeat_factors_takes_the_drawn_epoch_and_resumes_exactly(sam
     assert "finite and >= 0" in capsys.readouterr().err
 
 
-def test_a_mirrored_run_resumes_exactly_and_mirrors_by_the_seed(sample_dir, tmp_path):
+def test_a_mirrored_run_resumes_exactly_and_mirrors_by_the_seed(sample_dir, tmp_path, capsys):
     files = SampleFiles.from_directory(sample_dir, 10)
-    config = TrainConfig(epochs=2, batch_size=4, learning_rate=1e-3, seed=5, dropout=0.0, mirror_probability=0.5)
+    config = TrainConfig(epochs=2, batch_size=4, learning_rate=1e-3, seed=5, dropout=0.0, mirrors=(("*", 0.5),))
     whole = train(files, None, str(tmp_path / "whole"), config, progress=False)
     first = train(files, None, str(tmp_path / "pieces"), config, progress=False, stop_after_steps=4)
     assert not first.finished
@@ -154,13 +156,43 @@ def test_a_mirrored_run_resumes_exactly_and_mirrors_by_the_seed(sample_dir, tmp_
     assert rest.finished and [log.train for log in rest.logs] == [log.train for log in whole.logs]
     last = "epoch_2.pth"
     assert _max_difference(_weights(tmp_path / "whole" / last), _weights(tmp_path / "pieces" / last)) == 0
-    plain = train(files, None, str(tmp_path / "plain"), replace(config, mirror_probability=0.0), progress=False)
-    assert _max_difference(_weights(tmp_path / "whole" / last), _weights(tmp_path / "plain" / last)) > 0
-    with pytest.raises(ValueError, match="mirror_probability="):  # mirroring changes what the run computes
-        train(files, None, str(tmp_path / "plain"), replace(config, epochs=3), progress=False, resume=True)
-    with pytest.raises(ValueError, match=r"mirror_probability must lie in \[0, 1\]"):
-        TrainConfig(mirror_probability=1.5)
+    plain = train(files, None, str(tmp_path / "plain"), replace(config, mirrors=()), progress=False)
     assert plain.finished
+    assert _max_difference(_weights(tmp_path / "whole" / last), _weights(tmp_path / "plain" / last)) > 0
+    with pytest.raises(ValueError, match="mirrors="):  # mirroring changes what the run computes
+        train(files, None, str(tmp_path / "plain"), replace(config, epochs=3), progress=False, resume=True)
+    with pytest.raises(ValueError, match=r"mirror probabilities must lie in \[0, 1\]"):
+        TrainConfig(mirrors=(("*", 1.5),))
+    with pytest.raises(ValueError, match=r"mirror patterns \['waymo_\*'\] match no training sample"):
+        train(files, None, str(tmp_path / "typo"), replace(config, mirrors=(("waymo_*", 1.0),)), progress=False)
+    # only the samples a pattern names are mirrored: a run mirroring every changing_lane sample and nothing else
+    # equals one whose changing_lane files were mirrored on disk
+    only = replace(config, epochs=1, mirrors=(("changing_lane_*", 1.0),))
+    train(files, None, str(tmp_path / "only"), only, progress=False)
+    flipped_dir = tmp_path / "flipped_files"
+    flipped_dir.mkdir()
+    for index, name in enumerate(files.names):
+        arrays = {k: v[None] for k, v in files[index].items()}
+        if name.startswith("changing_lane_"):
+            arrays = mirror_samples(arrays, torch.tensor([True]))
+        write_samples([TrainingSample(name, {k: v[0].numpy() for k, v in arrays.items()})], str(flipped_dir))
+    flipped = SampleFiles.from_directory(str(flipped_dir), 10)
+    assert flipped.names == files.names
+    train(flipped, None, str(tmp_path / "on_disk"), replace(only, mirrors=()), progress=False)
+    difference = _max_difference(
+        _weights(tmp_path / "only" / "epoch_1.pth"), _weights(tmp_path / "on_disk" / "epoch_1.pth")
+    )
+    assert difference == 0
+    # the command line: [GLOB=]P
+    args = ["train", "--train", sample_dir, "--epochs", "1", "--batch-size", "4", "--max-steps-per-epoch", "1"]
+    assert main([*args, "--out", str(tmp_path / "cli"), "--mirror", "changing_lane_*=0.5", "--mirror", "1"]) == 0
+    saved = torch.load(tmp_path / "cli" / STATE_FILE, weights_only=False)["config"]
+    assert tuple(map(tuple, saved["mirrors"])) == (("changing_lane_*", 0.5), ("*", 1.0))
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "bad"), "--mirror", "changing_lane_*=often"]) == 2
+    assert "--mirror takes [GLOB=]P" in capsys.readouterr().err
+    assert main([*args, "--out", str(tmp_path / "bad"), "--mirror", "2"]) == 2
+    assert "mirror probabilities must lie in [0, 1]" in capsys.readouterr().err
 
 
 def test_bucketed_orders_put_samples_of_similar_size_together(sample_dir):

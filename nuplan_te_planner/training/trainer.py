@@ -114,9 +114,10 @@ class TrainConfig:
     # (glob, factor) pairs: samples whose name matches the glob are drawn factor times per epoch (the first matching
     # pattern counts; others once), :func:`sample_repeats`; () draws every sample once, GameFormer-Planner's epoch
     repeats: Tuple[Tuple[str, float], ...] = ()
-    # each drawn sample is mirrored about the ego's x axis (:func:`mirror_samples`) with this probability, seeded by
-    # (seed, epoch, step) so that a resumed run mirrors the same samples; 0: no augmentation, GameFormer-Planner's
-    mirror_probability: float = 0.0
+    # (glob, probability) pairs: a drawn sample whose name matches the glob is mirrored about the ego's x axis
+    # (:func:`mirror_samples`) with that probability (the first matching pattern counts; others never), seeded by
+    # (seed, epoch, step) so that a resumed run mirrors the same samples; (): no augmentation, GameFormer-Planner's
+    mirrors: Tuple[Tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.precision not in TRAINING_PRECISIONS:
@@ -130,8 +131,10 @@ class TrainConfig:
         if any(not math.isfinite(factor) or factor < 0 for _, factor in repeats):
             raise ValueError(f"repeat factors must be finite and >= 0, got {repeats}")
         object.__setattr__(self, "repeats", repeats)
-        if not 0.0 <= self.mirror_probability <= 1.0:
-            raise ValueError(f"mirror_probability must lie in [0, 1], got {self.mirror_probability}")
+        mirrors = tuple((str(pattern), float(chance)) for pattern, chance in self.mirrors)
+        if any(not 0.0 <= chance <= 1.0 for _, chance in mirrors):
+            raise ValueError(f"mirror probabilities must lie in [0, 1], got {mirrors}")
+        object.__setattr__(self, "mirrors", mirrors)
 
 
 @dataclass
@@ -278,6 +281,26 @@ def parameter_groups(model: nn.Module, head_lr_scale: float, score_lr_scale: flo
     ]
 
 
+def pattern_groups(names: Sequence[str], patterns: Sequence[str], what: str) -> torch.Tensor:
+    """Each name's group: the index of the first of ``patterns`` (:func:`fnmatch.fnmatchcase`) that it matches, or
+    ``len(patterns)`` for a name that none matches.
+
+    :raises ValueError: when a pattern matches no name (a typo would silently leave its samples alone); ``what`` names
+        the patterns' option in the message.
+    """
+    group = torch.full((len(names),), len(patterns), dtype=torch.long)
+    for index, name in enumerate(names):
+        for g, pattern in enumerate(patterns):
+            if fnmatch.fnmatchcase(name, pattern):
+                group[index] = g
+                break
+    counts = torch.bincount(group, minlength=len(patterns) + 1)
+    unmatched = [pattern for g, pattern in enumerate(patterns) if counts[g] == 0]
+    if unmatched:
+        raise ValueError(f"{what} patterns {unmatched} match no training sample (names look like {names[0]!r})")
+    return group
+
+
 def sample_repeats(names: Sequence[str], repeats: Sequence[Tuple[str, float]]) -> Tuple[torch.Tensor, List[float]]:
     """Each sample's repeat group under ``repeats`` ((glob, factor) pairs, matched with :func:`fnmatch.fnmatchcase`
     against the sample's name, the first matching pattern counting): the group of each sample (an index into the
@@ -287,16 +310,8 @@ def sample_repeats(names: Sequence[str], repeats: Sequence[Tuple[str, float]]) -
         factors leave no sample to draw.
     """
     factors = [float(factor) for _, factor in repeats] + [1.0]
-    group = torch.full((len(names),), len(repeats), dtype=torch.long)
-    for index, name in enumerate(names):
-        for g, (pattern, _) in enumerate(repeats):
-            if fnmatch.fnmatchcase(name, pattern):
-                group[index] = g
-                break
+    group = pattern_groups(names, [pattern for pattern, _ in repeats], "repeat")
     counts = torch.bincount(group, minlength=len(factors))
-    unmatched = [pattern for g, (pattern, _) in enumerate(repeats) if counts[g] == 0]
-    if unmatched:
-        raise ValueError(f"repeat patterns {unmatched} match no training sample (names look like {names[0]!r})")
     if sum(round(f * int(n)) for f, n in zip(factors, counts)) == 0:
         raise ValueError(f"the repeat factors {list(repeats)} leave no training sample to draw")
     return group, factors
@@ -837,6 +852,13 @@ class Trainer:
                     + f" = {self.epoch_length}",
                     flush=True,
                 )
+        self.mirror_chance: Optional[torch.Tensor] = None  # each training sample's mirror probability
+        if config.mirrors:
+            names = getattr(self.train_set, "names", None)
+            if names is None:
+                raise ValueError("mirrors need a training set with sample names (SampleFiles, SampleSet)")
+            group = pattern_groups(names, [pattern for pattern, _ in config.mirrors], "mirror")
+            self.mirror_chance = torch.tensor([chance for _, chance in config.mirrors] + [0.0])[group]
         self.steps_per_epoch = math.ceil(self.epoch_length / config.batch_size)
         if config.max_steps_per_epoch is not None:
             self.steps_per_epoch = min(self.steps_per_epoch, config.max_steps_per_epoch)
@@ -1002,8 +1024,8 @@ class Trainer:
         config, run = self.config, self.run
         step = run.step_in_epoch
         global_size = len(sampler.global_batch(step))
-        if config.mirror_probability > 0.0:
-            batch = mirror_samples(batch, self.mirror_flags(run.epoch, step, global_size))
+        if self.mirror_chance is not None:
+            batch = mirror_samples(batch, self.mirror_flags(run.epoch, step, sampler.global_batch(step)))
         batch = _to_device(batch, self.device)
         with autocast(self.dtype, self.device):
             terms, plan, last, best, outputs = _step(
@@ -1042,12 +1064,12 @@ class Trainer:
         run.samples += global_size
         return loss
 
-    def mirror_flags(self, epoch: int, step: int, global_size: int) -> torch.Tensor:
-        """Which of this process's samples of global batch ``step`` of ``epoch`` are mirrored: a draw per sample of the
-        global batch from ``(seed, epoch, step)`` alone (the same for any number of processes and after a resume),
-        this process's share of it."""
-        draw = torch.rand(global_size, generator=_generator(self.config.seed, epoch, step, _MIRROR_STREAM))
-        flags = draw < self.config.mirror_probability
+    def mirror_flags(self, epoch: int, step: int, global_batch: torch.Tensor) -> torch.Tensor:
+        """Which of this process's samples of ``global_batch`` (step ``step`` of ``epoch``, sample indices) are
+        mirrored: a draw per sample of the global batch from ``(seed, epoch, step)`` alone (the same for any number of
+        processes and after a resume) against each sample's probability (``mirrors``), this process's share of it."""
+        draw = torch.rand(len(global_batch), generator=_generator(self.config.seed, epoch, step, _MIRROR_STREAM))
+        flags = draw < self.mirror_chance[global_batch]
         return torch.tensor_split(flags, self.processes.world_size)[self.processes.rank]
 
     def end_epoch(self) -> None:
