@@ -291,10 +291,12 @@ def mirror_samples(batch: Mapping[str, torch.Tensor], flags: torch.Tensor) -> Di
     if unknown:
         raise KeyError(f"no mirroring rule for {unknown}")
     flags = flags.to(torch.bool)
+    if not bool(flags.any()):
+        return dict(batch)
     out = {}
     for key, values in batch.items():
         channels = list(MIRRORED_CHANNELS[key])
-        if not channels or not bool(flags.any()):
+        if not channels:
             out[key] = values
             continue
         sign = torch.ones(values.shape[-1], dtype=values.dtype, device=values.device)

@@ -457,6 +457,7 @@ def motion_metrics(
         "planner_fhe": float((plan_fhe * planned).sum()),
         "planner_along_ade": float((plan_along * planned).sum()),
         "planner_across_ade": float((plan_across * planned).sum()),
+        "planner_split_n": float(planned.sum()),  # the split's own count: a run resumed from sums without it
         "planner_n": float(planned.sum()),
     }
     groups = {"": torch.ones_like(final)}
@@ -496,9 +497,11 @@ PREDICTOR_GROUPS = ("predictor_", "predictor_moving_", "predictor_likely_", "pre
 def _pool(total: Dict[str, float]) -> Dict[str, float]:
     """Summed :func:`motion_metrics` (and ``loss`` / ``loss_n``) -> the means."""
     out = {"loss": total["loss"] / max(total["loss_n"], 1.0)} if "loss" in total else {}
-    for name in ("planner_ade", "planner_fde", "planner_ahe", "planner_fhe", "planner_along_ade", "planner_across_ade"):
-        if name in total:  # the along / across split: not in the sums of runs logged before it
-            out[name] = total[name] / max(total["planner_n"], 1.0)
+    for name in ("planner_ade", "planner_fde", "planner_ahe", "planner_fhe"):
+        out[name] = total[name] / max(total["planner_n"], 1.0)
+    for name in ("planner_along_ade", "planner_across_ade"):
+        if name in total:  # over the steps that summed it (a resumed run's saved sums may lack it)
+            out[name] = total[name] / max(total["planner_split_n"], 1.0)
     for name in PREDICTOR_GROUPS:
         if f"{name}ade_n" not in total:
             continue
