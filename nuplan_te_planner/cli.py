@@ -323,29 +323,27 @@ def _nuplan_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
-def _repeat_pattern(text: str) -> Tuple[str, float]:
-    """``GLOB=FACTOR`` of ``te-planner train --repeat`` -> (glob, factor); :class:`TrainConfig` checks the factor."""
-    pattern, sep, factor = text.rpartition("=")
+def _glob_value(text: str, default_glob: Optional[str], usage: str) -> Tuple[str, float]:
+    """``GLOB=VALUE`` (or ``VALUE`` alone where ``default_glob`` is given) of a training option -> (glob, value);
+    :class:`TrainConfig` checks the value's range. ``usage`` is the message for text of another form."""
+    pattern, sep, number = text.rpartition("=")
     try:
-        value = float(factor) if sep and pattern else None
+        value = float(number) if (sep and pattern) or (not sep and default_glob is not None) else None
     except ValueError:  # not a number: the same message as a missing "="
         value = None
     if value is None:
-        raise ValueError(f"--repeat takes GLOB=FACTOR with a factor >= 0 (e.g. 'nuscenes_*=4'), got {text!r}")
-    return pattern, value
+        raise ValueError(f"{usage}, got {text!r}")
+    return (pattern if sep else default_glob), value
+
+
+def _repeat_pattern(text: str) -> Tuple[str, float]:
+    """``GLOB=FACTOR`` of ``te-planner train --repeat`` -> (glob, factor)."""
+    return _glob_value(text, None, "--repeat takes GLOB=FACTOR with a factor >= 0 (e.g. 'nuscenes_*=4')")
 
 
 def _mirror_pattern(text: str) -> Tuple[str, float]:
-    """``[GLOB=]P`` of ``te-planner train --mirror`` -> (glob, probability), ``*`` without a glob; :class:`TrainConfig`
-    checks the probability."""
-    pattern, sep, chance = text.rpartition("=")
-    try:
-        value = float(chance) if not sep or pattern else None
-    except ValueError:
-        value = None
-    if value is None:
-        raise ValueError(f"--mirror takes [GLOB=]P with P in [0, 1] (e.g. 'nuscenes_*=0.5' or 0.5), got {text!r}")
-    return (pattern if sep else "*"), value
+    """``[GLOB=]P`` of ``te-planner train --mirror`` -> (glob, probability), ``*`` without a glob."""
+    return _glob_value(text, "*", "--mirror takes [GLOB=]P with P in [0, 1] (e.g. 'nuscenes_*=0.5' or 0.5)")
 
 
 def _train(args: argparse.Namespace) -> int:
