@@ -399,6 +399,7 @@ def _train(args: argparse.Namespace) -> int:
             decoder_levels=args.decoder_levels,
             max_steps_per_epoch=args.max_steps_per_epoch,
             control_bound_weight=args.control_bound_weight,
+            score_temperature_m=args.score_temperature,
             zero_init_plan_output=args.zero_init_plan_output,
             precision=args.precision,
             dropout=args.dropout,
@@ -508,7 +509,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from nuplan_te_planner.model import load_gameformer
     from nuplan_te_planner.model.checkpoint import resolve_checkpoint
     from nuplan_te_planner.training import SampleFiles
-    from nuplan_te_planner.training.evaluation import evaluation_rows, format_rows
+    from nuplan_te_planner.training.evaluation import evaluation_rows, format_rows, format_type_rows
 
     path = resolve_checkpoint(args.checkpoint)
     if path is None:
@@ -520,6 +521,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     gate = f"thresholds {list(thresholds)}" if thresholds else "gate off"
     print(f"{path}, {gate}, {len(samples)} frames; lengths in metres, 8 s horizon (or the logged part of it)")
     print(format_rows(rows))
+    print("\nThe neighbours per agent type (gate as above):\n")
+    print(format_type_rows(rows))
     return 0
 
 
@@ -828,6 +831,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="what the decoders' means are offsets from: the agent's current position (none, GameFormer-Planner), "
         "its constant-velocity path, or one path per mode of a kinematic fan; default: none, or the --init "
         "checkpoint's own",
+    )
+    tr.add_argument(
+        "--score-temperature",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="soft targets for the mode scores: softmax(-distance / M) over the modes' mean distances to the logged "
+        "future, metres, so that the top score goes to a mode close in more futures (default 0: the best mode "
+        "alone, GameFormer-Planner's)",
     )
     tr.add_argument(
         "--control-bound-weight",

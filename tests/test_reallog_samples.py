@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import glob
+import json
 import os
 import pickle
 import shutil
@@ -187,6 +188,12 @@ def test_metrics_average_the_logged_steps_and_split_moving_neighbours():
     assert m["predictor_ade"] == 0.0 and m["predictor_likely_ade"] / m["predictor_likely_ade_n"] == pytest.approx(3)
     assert m["predictor_moving_ade_n"] == 80 and m["predictor_ade_n"] == 160  # one of the two moves
     assert m["predictor_likely_miss"] == 2 and m["predictor_miss"] == 0
+    types = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])  # a car (the mover) and a pedestrian (standing)
+    typed = motion_metrics(plan, modes, best, ego, neighbors, None, valid, likely, current, types)
+    assert {k: typed[k] for k in m} == m  # the pooled metrics stay
+    assert typed["predictor_vehicle_ade_n"] == 80 and typed["predictor_pedestrian_ade_n"] == 80
+    assert typed["predictor_bicycle_ade_n"] == 0
+    assert typed["predictor_likely_pedestrian_ade"] / 80 == pytest.approx(3) and typed["predictor_pedestrian_ade"] == 0
 
 
 def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys):
@@ -202,11 +209,15 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
     printed = capsys.readouterr().out
     assert "| ngsim | 1 | 1 | 0 | 0 |" in printed and "| nuscenes | 1 | 1 | 0 | 0 |" in printed
     assert main(["evaluate", "--samples", str(out / "test")]) == 0
-    table = capsys.readouterr().out
+    table, by_type = capsys.readouterr().out.split("The neighbours per agent type")
     rows = {
         line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("| ") and "---" not in line
     }
     assert {"ngsim", "nuscenes", "all"} <= set(rows)
+    typed = [line.split("|")[1:4] for line in by_type.splitlines() if line.startswith("| ") and "---" not in line]
+    kinds = {(source.strip(), kind.strip()): int(count) for source, kind, count in typed[1:]}
+    assert ("ngsim", "vehicle") in kinds and ("ngsim", "pedestrian") not in kinds  # NGSIM logs vehicles only
+    assert kinds[("all", "vehicle")] == kinds[("ngsim", "vehicle")] + kinds.get(("nuscenes", "vehicle"), 0)
     assert "| plan along-path m (CV, ratio) | plan across-path m (CV, ratio) |" in table  # speed vs path
     assert main(["evaluate", "--samples", str(out / "test"), "--thresholds", "reallogs"]) == 0
     gated = capsys.readouterr().out
@@ -222,9 +233,11 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
                  "120", "--quiet"]) == 0  # fmt: skip
     run = tmp_path / "run"
     args = ["train", "--train", str(synth), str(out / "test"), "--out", str(run), "--epochs", "1", "--batch-size",
-            "4", "--max-steps-per-epoch", "2", "--quiet"]  # fmt: skip
+            "4", "--max-steps-per-epoch", "2", "--score-temperature", "2.5", "--quiet"]  # fmt: skip
     assert main(args) == 0
     capsys.readouterr()
+    with open(run / "run.json") as f:
+        assert json.load(f)["config"]["score_temperature_m"] == 2.5  # soft score targets, kept for --resume
     files = SampleFiles.from_directories([str(synth), str(out / "test")])
     assert len(files) == len(glob.glob(str(synth / "*.npz"))) + len(glob.glob(str(out / "test" / "*.npz")))
     assert read_sample(str(files.paths[0]))[EGO_VALID_KEY].shape == (80,)

@@ -26,6 +26,7 @@ from nuplan_te_planner.training import (
     gameformer_loss,
     imitation_loss,
     mirror_samples,
+    score_targets,
     synth14_sample_steps,
     synth14_samples,
     train,
@@ -120,6 +121,59 @@ def test_imitation_loss_by_hand():
     assert best.item() == 1
     # exact mode: NLL = log sigma_x + log sigma_y = -4; CE of equal logits with smoothing = log 2
     assert loss.item() == pytest.approx(-4.0 + math.log(2.0), abs=1e-5)
+
+
+def test_soft_score_targets_by_hand():
+    distances = torch.tensor([[[0.5, 1.5, 3.5]]])  # (1, 1, 3) mean distances, m
+    assert torch.equal(score_targets(distances, 0.0), torch.tensor([[[1.0, 0.0, 0.0]]]))
+    soft = score_targets(distances, 2.0)
+    weights = torch.tensor([1.0, math.exp(-0.5), math.exp(-1.5)])
+    assert torch.allclose(soft[0, 0], weights / weights.sum())
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="temperature"):
+            score_targets(distances, bad)
+    with pytest.raises(ValueError, match="score_temperature_m"):
+        TrainConfig(score_temperature_m=-1.0)
+    # the loss's score term: cross-entropy towards the soft target (label smoothing 0.2 over the 2 modes)
+    truth = torch.tensor([[[[1.0, 1.0]] * 3]])
+    observed = torch.ones(1, 1, 3, dtype=torch.bool)
+    traj = _gmm([1.0, 1.0], [1.0, 2.0])  # mode 1 exact, mode 0 one metre off at every step
+    scores = torch.tensor([[[0.3, -0.2]]])
+    hard, _ = imitation_loss(traj, scores, truth, observed)
+    loss, best = imitation_loss(traj, scores, truth, observed, score_temperature_m=1.0)
+    assert best.item() == 1
+    target = torch.tensor([math.exp(-1.0), 1.0]) / (1.0 + math.exp(-1.0)) * 0.8 + 0.1
+    log_p = torch.log_softmax(scores[0, 0], -1)
+    nll = hard.item() - float(-(torch.tensor([0.1, 0.9]) * log_p).sum())  # the Gaussian term alone
+    assert loss.item() == pytest.approx(nll + float(-(target * log_p).sum()), abs=1e-5)
+
+
+def test_soft_score_targets_rank_first_the_mode_of_least_expected_distance():
+    """Futures that split: 40% stop, 30% walk at 1 m/s, 30% at 1.25 m/s; modes: stop, 1 m/s, 1.25 m/s. Stopping is
+    the most often best (hard targets rank it first) but walking at 1 m/s is the closest on average: soft targets
+    of a temperature near the modes' spread rank it first."""
+    t = torch.arange(1, 9, dtype=torch.float32)  # s
+    modes = torch.stack([0.0 * t, 1.0 * t, 1.25 * t])  # (3, 8) x, m
+    futures = torch.cat([modes[:1].expand(4, -1), modes[1:2].expand(3, -1), modes[2:].expand(3, -1)])  # (10, 8)
+    xy = lambda x: torch.stack([x, torch.zeros_like(x)], -1)  # noqa: E731
+    traj = torch.cat([xy(modes), torch.full((3, 8, 2), -2.0)], -1)[None, None].expand(10, 1, -1, -1, -1)
+    truth = xy(futures)[:, None]  # (10, 1, 8, 2)
+    observed = torch.ones(10, 1, 8, dtype=torch.bool)
+    expected = torch.linalg.norm(traj[:, 0, :, :, :2] - truth[:, :, None, :, :2][:, 0], dim=-1).mean((0, 2))
+    assert expected.argmin().item() == 1  # the closest on average: walking at 1 m/s
+
+    def trained_logits(temperature_m):
+        logits = torch.zeros(3, requires_grad=True)
+        optimizer = torch.optim.SGD([logits], lr=1.0)
+        for _ in range(300):
+            optimizer.zero_grad()
+            loss, _ = imitation_loss(traj, logits.expand(10, 1, 3), truth, observed, score_temperature_m=temperature_m)
+            loss.backward()
+            optimizer.step()
+        return logits.detach()
+
+    assert trained_logits(0.0).argmax().item() == 0  # hard targets: the most often best, stopping
+    assert trained_logits(5.0).argmax().item() == 1
 
 
 def test_unobserved_steps_do_not_count():

@@ -12,6 +12,7 @@ from nuplan_te_planner.training.loss import (
     gameformer_loss,
     imitation_loss,
     planning_loss,
+    score_targets,
 )
 from nuplan_te_planner.training.samples import (
     FILE_KEYS,
@@ -75,6 +76,7 @@ __all__ = [
     "read_sample",
     "sample_paths",
     "sample_repeats",
+    "score_targets",
     "sample_token_counts",
     "scenario_type_counts",
     "scenario_type_of",

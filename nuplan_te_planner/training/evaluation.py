@@ -18,7 +18,7 @@ from typing import Dict, List, Optional, Sequence
 from nuplan_te_planner.model import GameFormer
 from nuplan_te_planner.training.reallog_samples import MANIFEST
 from nuplan_te_planner.training.samples import SampleFiles, scenario_type_of
-from nuplan_te_planner.training.trainer import constant_velocity_metrics, evaluate
+from nuplan_te_planner.training.trainer import AGENT_TYPE_GROUPS, constant_velocity_metrics, evaluate
 
 #: (metric key, column title): the plan head, the neighbours' best of 6 and most likely mode, all and moving ones.
 COLUMNS = (
@@ -63,7 +63,8 @@ def evaluation_rows(
 ) -> List[dict]:
     """Per source and for all: ``{"source", "frames", "model": metrics, "cv": metrics, "fan": metrics,
     "prior_fan": metrics}`` (the fan: :func:`~.trainer.kinematic_fan_paths`, six fixed kinematic modes for the
-    neighbours; the prior's fan: the paths of the ``kinematic_fan`` motion prior)."""
+    neighbours; the prior's fan: the paths of the ``kinematic_fan`` motion prior). The model's and constant
+    velocity's metrics hold the neighbours' per agent type too (:func:`format_type_rows`)."""
     model.set_thresholds(thresholds)
     groups = samples_by_source(samples)
     if len(groups) > 1:
@@ -72,13 +73,18 @@ def evaluation_rows(
         {
             "source": source,
             "frames": len(group),
-            "model": evaluate(model, group, batch_size),
-            "cv": constant_velocity_metrics(group),
+            "model": evaluate(model, group, batch_size, by_type=True),
+            "cv": constant_velocity_metrics(group, by_type=True),
             "fan": constant_velocity_metrics(group, fan="speed_scaled"),
             "prior_fan": constant_velocity_metrics(group, fan="kinematic_fan"),
         }
         for source, group in groups.items()
     ]
+
+
+def _ratio_cell(model: float, cv: float) -> str:
+    """``model (cv, model / cv x)``."""
+    return f"{model:.3f} ({cv:.3f}, {model / cv if cv else float('nan'):.2f}x)"
 
 
 def format_rows(rows: Sequence[dict]) -> str:
@@ -96,7 +102,7 @@ def format_rows(rows: Sequence[dict]) -> str:
             model, cv = row["model"].get(key, float("nan")), row["cv"].get(key, float("nan"))
             if "miss" in title:
                 continue
-            cells.append(f"{model:.3f} ({cv:.3f}, {model / cv if cv else float('nan'):.2f}x)")
+            cells.append(_ratio_cell(model, cv))
         nan = float("nan")
         miss = f"{row['model'].get('predictor_miss_rate', nan):.3f} ({row['cv'].get('predictor_miss_rate', nan):.3f})"
         decodes = f"{row['model'].get('agent_decodes', nan):.2f}"
@@ -109,4 +115,32 @@ def format_rows(rows: Sequence[dict]) -> str:
             + " | ".join(cells)
             + f" | {miss} | {decodes} | {fan_cell} | {prior_cell} |"
         )
+    return "\n".join(lines)
+
+
+#: (metric key infix, column title) of :func:`format_type_rows`.
+TYPE_COLUMNS = (("predictor_", "best-of-6 ADE"), ("predictor_likely_", "most likely ADE"))
+
+
+def format_type_rows(rows: Sequence[dict]) -> str:
+    """A Markdown table of the neighbours per source and agent type (types with none left out): how many (with a
+    logged end), the best-of-6 and the most likely mode's ADE against constant velocity's and the ratio. A
+    forecast that is right for cars and wrong for pedestrians shows here, not in the pooled table."""
+    lines = [
+        "| source | agent type | neighbours | "
+        + " | ".join(f"{title} m (CV, ratio)" for _, title in TYPE_COLUMNS)
+        + " |",
+        "| --- | --- | ---: |" + " ---: |" * len(TYPE_COLUMNS),
+    ]
+    nan = float("nan")
+    for row in rows:
+        for kind in AGENT_TYPE_GROUPS:
+            agents = row["model"].get(f"predictor_{kind}_agents", 0.0)
+            if not agents:
+                continue
+            cells = []
+            for infix, _ in TYPE_COLUMNS:
+                model, cv = row["model"].get(f"{infix}{kind}_ade", nan), row["cv"].get(f"{infix}{kind}_ade", nan)
+                cells.append(_ratio_cell(model, cv))
+            lines.append(f"| {row['source']} | {kind} | {int(agents)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

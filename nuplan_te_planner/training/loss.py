@@ -16,10 +16,19 @@ layer clamps its (acceleration, curvature) outputs to [-5, 5] m/s^2 and [-0.5, 0
 a clamped output, so an output pushed beyond its bound stays there. :func:`control_bound_loss` (the mean excess of the
 raw controls beyond the bounds, each divided by its bound) pulls such outputs back to where the planning loss reaches
 them; it is zero for any controls within the bounds, so it leaves the optimum of the original objective unchanged.
+
+Another (``score_temperature_m``, 0 = off, GameFormer-Planner's hard target): the score cross-entropy's target is
+``softmax(-(d_k - min_j d_j) / temperature)`` over the modes' mean distances ``d_k`` to the logged future (metres)
+instead of the best mode alone. With the hard target the top score goes to the mode that is most often the best; a
+mode that is nearly as good as the best gets no credit, so where futures split (a pedestrian who may stop at the
+kerb, a car that may brake) the top score can go to a mode that is far off whenever it is not the best. A soft target
+credits every mode by how close it came, and as the temperature grows the top score tends to the mode of least
+expected distance: what a single forecast (the scorer's most likely mode, the "most likely" metrics) needs.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable, Dict, List, Optional, Tuple
 
@@ -76,12 +85,27 @@ def observed_mask(futures: torch.Tensor) -> torch.Tensor:
     return futures[..., :2].ne(0).any(-1)
 
 
+def mode_distances(trajectories: torch.Tensor, truth: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+    """``(B, N, M, T, >=2)`` predictions, ``(B, N, T, >=2)`` truth, ``(B, N, T)`` mask -> ``(B, N, M)`` each mode's
+    mean distance to the truth over the observed steps, metres (0 for an agent with none observed)."""
+    distance = torch.linalg.norm(trajectories[..., :2] - truth[:, :, None, :, :2], dim=-1)  # (B, N, M, T)
+    weight = observed[:, :, None].to(distance.dtype)
+    return (distance * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
+
+
 def best_modes(trajectories: torch.Tensor, truth: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
     """``(B, N, M, T, >=2)`` predictions, ``(B, N, T, >=2)`` truth, ``(B, N, T)`` mask -> ``(B, N)`` best mode index."""
-    distance = torch.linalg.norm(trajectories[..., :2] - truth[:, :, None, :, :2], dim=-1)  # (B, N, M, T)
-    weight = observed[:, :, None].float()
-    mean = (distance * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
-    return mean.argmin(dim=-1)
+    return mode_distances(trajectories, truth, observed).argmin(dim=-1)
+
+
+def score_targets(distances: torch.Tensor, temperature_m: float) -> torch.Tensor:
+    """``(B, N, M)`` mean distances (m) -> ``(B, N, M)`` the score cross-entropy's target distribution: one-hot on the
+    best mode for ``temperature_m`` 0 (GameFormer-Planner's), else ``softmax(-(d - min d) / temperature_m)``."""
+    if temperature_m < 0 or not math.isfinite(temperature_m):
+        raise ValueError(f"the score temperature must be finite and >= 0 m, got {temperature_m}")
+    if temperature_m == 0:
+        return F.one_hot(distances.argmin(-1), distances.shape[-1]).to(distances.dtype)
+    return torch.softmax(-(distances - distances.amin(-1, keepdim=True)) / temperature_m, dim=-1)
 
 
 def _imitation_parts(
@@ -90,17 +114,24 @@ def _imitation_parts(
     truth: torch.Tensor,
     observed: torch.Tensor,
     mask_unobserved: bool,
+    score_temperature_m: float = 0.0,
 ) -> Tuple[MeanParts, MeanParts, torch.Tensor]:
-    """One level's Gaussian NLL of the best mode and the score cross-entropy as sums and counts, and the best modes."""
+    """One level's Gaussian NLL of the best mode and the score cross-entropy (towards :func:`score_targets`) as sums
+    and counts, and the best modes."""
     b, n = trajectories.shape[:2]
     if not mask_unobserved:  # GameFormer-Planner: unobserved predictions are zeroed and still averaged
         trajectories = trajectories * observed[:, :, None, :, None].to(trajectories.dtype)
-    best = best_modes(trajectories, truth, observed)
+    distances = mode_distances(trajectories, truth, observed)
+    best = distances.argmin(dim=-1)
     chosen = trajectories[torch.arange(b)[:, None], torch.arange(n)[None, :], best]  # (B, N, T, 4)
     log_sigma = chosen[..., 2:4].clamp(*LOG_SIGMA_RANGE)
     error = (truth[..., :2] - chosen[..., :2]) / torch.exp(log_sigma)
     nll = log_sigma.sum(-1) + 0.5 * error.square().sum(-1)  # (B, N, T)
-    ce = F.cross_entropy(scores.permute(0, 2, 1), best, label_smoothing=SCORE_LABEL_SMOOTHING, reduction="none")
+    if score_temperature_m == 0:  # the class-index form: GameFormer-Planner's call, bit for bit
+        target = best
+    else:
+        target = score_targets(distances.detach(), score_temperature_m).permute(0, 2, 1)
+    ce = F.cross_entropy(scores.permute(0, 2, 1), target, label_smoothing=SCORE_LABEL_SMOOTHING, reduction="none")
     if mask_unobserved:
         weight = observed.to(nll.dtype)
         agent_observed = observed.any(-1).to(ce.dtype)  # (B, N)
@@ -118,14 +149,17 @@ def imitation_loss(
     truth: torch.Tensor,
     observed: torch.Tensor,
     mask_unobserved: bool = True,
+    score_temperature_m: float = 0.0,
 ) -> Tuple[torch.Tensor, torch.Tensor]:
-    """One level's Gaussian NLL of the best mode plus the score cross-entropy.
+    """One level's Gaussian NLL of the best mode plus the score cross-entropy (towards :func:`score_targets`).
 
     :param trajectories: ``(B, N, M, T, 4)`` (mu_x, mu_y, log_sigma_x, log_sigma_y), ego frame.
     :param scores: ``(B, N, M)`` mode logits. :param truth: ``(B, N, T, >=2)``. :param observed: ``(B, N, T)``.
     :return: the loss and the ``(B, N)`` best modes.
     """
-    gaussian, score, best = _imitation_parts(trajectories, scores, truth, observed, mask_unobserved)
+    gaussian, score, best = _imitation_parts(
+        trajectories, scores, truth, observed, mask_unobserved, score_temperature_m
+    )
     return gaussian.mean() + score.mean(), best
 
 
@@ -187,6 +221,7 @@ def gameformer_loss(
     control_bound_weight: float = 0.0,
     pool: CountPool = ONE_PROCESS,
     ego_future_valid: Optional[torch.Tensor] = None,
+    score_temperature_m: float = 0.0,
 ) -> Tuple[LossTerms, torch.Tensor]:
     """Sum over game levels of :func:`imitation_loss` plus :func:`planning_loss`, plus ``control_bound_weight`` times
     :func:`control_bound_loss` of ``outputs["plan_controls"]``. Computed in float32 whatever the outputs' dtype.
@@ -198,6 +233,7 @@ def gameformer_loss(
     :param ego_future_valid: ``(B, T)`` 1 where the ego's future is logged (recorded logs end): the steps past it
         are left out of the ego's imitation terms and the planning loss, whose final-state term takes the last
         logged step. None: every step logged (GameFormer-Planner's terms).
+    :param score_temperature_m: the score targets' temperature (:func:`score_targets`; 0: the best mode alone).
     :return: the loss terms and the last level's ``(B, N)`` best modes.
     """
     levels = sorted(int(k.split("_")[1]) for k in outputs if k.startswith("level_") and k.endswith("_interactions"))
@@ -220,6 +256,7 @@ def gameformer_loss(
             truth,
             observed,
             mask_unobserved,
+            score_temperature_m,
         )
         parts += [gaussian, score]
     parts.extend(_planning_parts(plan, ego_future.float(), ego_future_valid))

@@ -50,6 +50,7 @@ from torch import nn
 
 from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES
+from nuplan_te_planner.features.layout import NeighborFeature
 from nuplan_te_planner.model import GameFormer, load_gameformer
 from nuplan_te_planner.model.checkpoint import MOTION_PRIOR_KEYS, architecture_of, read_state_dict
 from nuplan_te_planner.model.modules import MOTION_PRIORS, kinematic_fan_anchor
@@ -98,6 +99,9 @@ class TrainConfig:
     neighbors: int = 10
     mask_unobserved: bool = True
     control_bound_weight: float = 0.0  # weight of the penalty on plan controls beyond their clamp (0: as the original)
+    # the score cross-entropy's target: softmax(-distance / this) over the modes, metres (loss.score_targets); 0: the
+    # best mode alone, as the original
+    score_temperature_m: float = 0.0
     zero_init_plan_output: bool = False  # fresh models: plan head's last layer zero, i.e. start at constant velocity
     max_steps_per_epoch: Optional[int] = None  # cap (smoke runs); None = the whole training set each epoch
     precision: str = "32"  # one of TRAINING_PRECISIONS
@@ -135,6 +139,8 @@ class TrainConfig:
         if any(not 0.0 <= chance <= 1.0 for _, chance in mirrors):
             raise ValueError(f"mirror probabilities must lie in [0, 1], got {mirrors}")
         object.__setattr__(self, "mirrors", mirrors)
+        if not math.isfinite(self.score_temperature_m) or self.score_temperature_m < 0:
+            raise ValueError(f"score_temperature_m must be finite and >= 0, got {self.score_temperature_m}")
 
 
 @dataclass
@@ -393,6 +399,8 @@ class EpochBatches(torch.utils.data.Sampler):
 
 #: A neighbour "moves" when its last logged future position is at least this far from its current one [m].
 MOVING_THRESHOLD_M = 2.0
+#: The agent types of the ``*_{type}_`` metric groups (``neighbor_types``), in the features' one-hot order.
+AGENT_TYPE_GROUPS = ("vehicle", "pedestrian", "bicycle")
 
 
 def _masked_errors(error: torch.Tensor, valid: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -415,6 +423,7 @@ def motion_metrics(
     ego_future_valid: Optional[torch.Tensor] = None,
     likely: Optional[torch.Tensor] = None,
     neighbor_current: Optional[torch.Tensor] = None,
+    neighbor_types: Optional[torch.Tensor] = None,
 ) -> Dict[str, float]:
     """Planner ADE/FDE/AHE/FHE of ``plan (B, T, 3)`` and its mean error along / across the logged path
     (``planner_along_ade`` / ``planner_across_ade``: the components of the position error on the logged heading and
@@ -427,6 +436,8 @@ def motion_metrics(
     :param likely: ``(B, N)`` each agent's most likely mode (the highest score): ``likely_*`` metrics of it too.
     :param neighbor_current: ``(B, >= N - 1, 2)`` the neighbours' current positions: ``moving_*`` metrics of the
         neighbours whose last logged future position is at least :data:`MOVING_THRESHOLD_M` from it.
+    :param neighbor_types: ``(B, >= N - 1, 3)`` the neighbours' type one-hot (vehicle, pedestrian, bicycle, the
+        features' order): ``{type}_*`` metrics of each type of :data:`AGENT_TYPE_GROUPS` too.
 
     Sums and counts, so that batches can be pooled: the values are totals, ``*_n`` the counts.
     """
@@ -465,6 +476,9 @@ def motion_metrics(
         last_position = truth[..., :2].gather(-2, last_valid_step(observed)[..., None, None].expand(-1, -1, 1, 2))
         travel = torch.linalg.norm(last_position[:, :, 0] - neighbor_current[:, : n - 1, :2].float(), dim=-1)
         groups["moving_"] = travel >= MOVING_THRESHOLD_M
+    if neighbor_types is not None:
+        for column, kind in enumerate(AGENT_TYPE_GROUPS):
+            groups[f"{kind}_"] = neighbor_types[:, : n - 1, column] > 0.5
     modes = {"predictor_": best} if likely is None else {"predictor_": best, "predictor_likely_": likely}
     for prefix, mode in modes.items():
         chosen = last_level[rows, agents, mode][:, 1:, :, :2]  # (B, N-1, T, 2)
@@ -490,8 +504,10 @@ def _add(totals: Dict[str, float], values: Dict[str, float]) -> None:
         totals[k] = totals.get(k, 0.0) + v
 
 
-#: The neighbour groups of :func:`motion_metrics` (best mode / most likely mode, all / moving neighbours).
-PREDICTOR_GROUPS = ("predictor_", "predictor_moving_", "predictor_likely_", "predictor_likely_moving_")
+#: The neighbour groups of :func:`motion_metrics` (best mode / most likely mode, all / moving neighbours / each type).
+PREDICTOR_GROUPS = ("predictor_", "predictor_moving_", "predictor_likely_", "predictor_likely_moving_") + tuple(
+    f"predictor_{likely}{kind}_" for likely in ("", "likely_") for kind in AGENT_TYPE_GROUPS
+)
 
 
 def _pool(total: Dict[str, float]) -> Dict[str, float]:
@@ -509,6 +525,8 @@ def _pool(total: Dict[str, float]) -> Dict[str, float]:
         out[f"{name}fde"] = total[f"{name}fde"] / max(total[f"{name}fde_n"], 1.0)
         if f"{name}miss" in total:
             out[f"{name}miss_rate"] = total[f"{name}miss"] / max(total[f"{name}fde_n"], 1.0)
+        if any(name.endswith(f"_{kind}_") for kind in AGENT_TYPE_GROUPS):
+            out[f"{name}agents"] = total[f"{name}fde_n"]  # how many neighbours of the type (with a logged end)
     if "plan_clamped" in total:
         out["plan_clamped"] = total["plan_clamped"] / max(total["plan_clamped_n"], 1.0)
     if "agent_decodes" in total:  # evaluation: agent-decodes per scene, all game levels (the gate's work)
@@ -527,6 +545,7 @@ def _step(
     mask_unobserved: bool,
     control_bound_weight: float,
     pool: CountPool = ONE_PROCESS,
+    score_temperature_m: float = 0.0,
 ):
     outputs, plan = model({k: batch[k] for k in INPUT_NAMES})
     terms, best = gameformer_loss(
@@ -538,11 +557,19 @@ def _step(
         control_bound_weight,
         pool,
         batch.get(EGO_VALID_KEY),
+        score_temperature_m,
     )
     return terms, plan, outputs[f"level_{levels}_interactions"], best, outputs
 
 
-def _batch_metrics(batch, plan, last, best, outputs, likely: Optional[torch.Tensor] = None) -> Dict[str, float]:
+def _neighbor_types(batch: Dict[str, torch.Tensor]) -> torch.Tensor:
+    """``(B, N, 3)`` the neighbours' current type one-hot (vehicle, pedestrian, bicycle)."""
+    return batch["neighbor_agents_past"][:, :, -1, NeighborFeature.VEHICLE : NeighborFeature.BICYCLE + 1]
+
+
+def _batch_metrics(
+    batch, plan, last, best, outputs, likely: Optional[torch.Tensor] = None, by_type: bool = False
+) -> Dict[str, float]:
     return motion_metrics(
         plan.detach(),
         last.detach(),
@@ -553,6 +580,7 @@ def _batch_metrics(batch, plan, last, best, outputs, likely: Optional[torch.Tens
         ego_future_valid=batch.get(EGO_VALID_KEY),
         likely=likely,
         neighbor_current=batch["neighbor_agents_past"][:, :, -1, :2],
+        neighbor_types=_neighbor_types(batch) if by_type else None,
     )
 
 
@@ -563,9 +591,12 @@ def evaluate(
     mask_unobserved: bool = True,
     control_bound_weight: float = 0.0,
     workers: int = 0,
+    score_temperature_m: float = 0.0,
+    by_type: bool = False,
 ) -> Dict[str, float]:
     """Loss, motion metrics and agent-decodes per scene of ``model`` (eval mode, no gradients, its gate as
-    configured) over ``samples`` (any dataset of sample dicts: :class:`SampleSet`, :class:`SampleFiles`)."""
+    configured) over ``samples`` (any dataset of sample dicts: :class:`SampleSet`, :class:`SampleFiles`); with
+    ``by_type`` the neighbours' metrics per agent type too (:data:`AGENT_TYPE_GROUPS`)."""
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -574,10 +605,15 @@ def evaluate(
         for batch in iterate_batches(samples, batch_size, workers, pin_memory=device.type == "cuda"):
             batch = _to_device(batch, device)
             terms, plan, last, best, outputs = _step(
-                model, model.decoder.levels, batch, mask_unobserved, control_bound_weight
+                model,
+                model.decoder.levels,
+                batch,
+                mask_unobserved,
+                control_bound_weight,
+                score_temperature_m=score_temperature_m,
             )
             likely = outputs[f"level_{model.decoder.levels}_scores"].argmax(-1)
-            metrics = _batch_metrics(batch, plan, last, best, outputs, likely)
+            metrics = _batch_metrics(batch, plan, last, best, outputs, likely, by_type)
             metrics["agent_decodes"] = float(outputs["agent_decodes"].sum())
             n = len(batch["ego_agent_future"])
             metrics.update(loss=float(terms.total) * n, loss_n=float(n))
@@ -620,11 +656,12 @@ FIXED_FANS = ("speed_scaled", "kinematic_fan")
 
 
 def constant_velocity_metrics(
-    samples: torch.utils.data.Dataset, batch_size: int = 256, fan: Optional[str] = None
+    samples: torch.utils.data.Dataset, batch_size: int = 256, fan: Optional[str] = None, by_type: bool = False
 ) -> Dict[str, float]:
     """:func:`evaluate`'s motion metrics of the constant-velocity baseline on ``samples``: every agent keeps its
     current velocity (ego frame) for 8 s, the ego along its current heading; one mode each. ``fan`` (one of
-    :data:`FIXED_FANS`): the neighbours get that fan's six modes instead (best of six; the most likely is mode 0)."""
+    :data:`FIXED_FANS`): the neighbours get that fan's six modes instead (best of six; the most likely is mode 0).
+    ``by_type``: the neighbours' metrics per agent type too (:data:`AGENT_TYPE_GROUPS`)."""
     if fan is not None and fan not in FIXED_FANS:
         raise ValueError(f"fan must be one of {FIXED_FANS} or None, not {fan!r}")
     totals: Dict[str, float] = {}
@@ -659,6 +696,7 @@ def constant_velocity_metrics(
             ego_future_valid=batch.get(EGO_VALID_KEY),
             likely=torch.zeros_like(best),
             neighbor_current=neighbors[:, :, :2],
+            neighbor_types=_neighbor_types(batch) if by_type else None,
         )
         _add(totals, metrics)
     return _pool(totals)
@@ -1038,6 +1076,7 @@ class Trainer:
                 config.mask_unobserved,
                 config.control_bound_weight,
                 self.pool,
+                config.score_temperature_m,
             )
         if not torch.isfinite(terms.total) and self.dtype != torch.float16:  # fp16: the scaler skips such steps
             names = getattr(self.train_set, "names", None)
@@ -1118,6 +1157,7 @@ class Trainer:
             config.mask_unobserved,
             config.control_bound_weight,
             config.workers,
+            config.score_temperature_m,
         )
 
     def record_curve(self) -> None:
