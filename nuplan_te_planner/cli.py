@@ -25,6 +25,7 @@ import logging
 import sys
 from typing import List, Optional, Tuple
 
+from nuplan_te_planner.model.modules import MOTION_PRIORS
 from nuplan_te_planner.model.precision import INFERENCE_PRECISIONS, TRAINING_PRECISIONS
 from nuplan_te_planner.runner.planners import PLANNERS
 from nuplan_te_planner.runner.simulation import CHALLENGES
@@ -827,10 +828,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--motion-prior",
         default=None,
-        choices=["none", "constant_velocity", "kinematic_fan"],
+        choices=list(MOTION_PRIORS),
         help="what the decoders' means are offsets from: the agent's current position (none, GameFormer-Planner), "
-        "its constant-velocity path, or one path per mode of a kinematic fan; default: none, or the --init "
-        "checkpoint's own",
+        "its constant-velocity path, or one path per mode of a kinematic fan (kinematic_fan_by_type: with mode "
+        "scores from a prior per agent type); default: none, or the --init checkpoint's own",
     )
     tr.add_argument(
         "--score-temperature",

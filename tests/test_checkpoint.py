@@ -260,3 +260,54 @@ def test_a_kinematic_fan_model_scores_its_modes_from_how_often_each_path_is_the_
     # the prior is a distribution over the six paths of each kind of agent
     for prior in (KINEMATIC_FAN_MODE_LOG_PRIOR, KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR):
         assert abs(float(torch.tensor(prior).exp().sum()) - 1.0) < 0.01
+
+
+def test_a_kinematic_fan_by_type_model_scores_each_agent_from_its_own_type(tmp_path, model, inputs):
+    from nuplan_te_planner.features.layout import AGENT_TYPE_NAMES, NeighborFeature
+    from nuplan_te_planner.model.checkpoint import architecture_of, read_state_dict
+    from nuplan_te_planner.model.modules import (
+        KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE,
+        KINEMATIC_FAN_STANDING_BELOW_MPS,
+        KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR_BY_TYPE,
+        mode_score_prior,
+    )
+    from nuplan_te_planner.training.trainer import with_motion_prior
+
+    typed_inputs = {k: v.clone() for k, v in inputs.items()}
+    neighbors = typed_inputs["neighbor_agents_past"]
+    kinds = torch.arange(neighbors.shape[1]) % len(AGENT_TYPE_NAMES)  # every type, moving and standing
+    one_hot = torch.nn.functional.one_hot(kinds, len(AGENT_TYPE_NAMES)).to(neighbors.dtype)
+    real = neighbors[..., :5].abs().sum((-1, -2)) > 0  # (B, A) padding keeps no type
+    typed = (one_hot[None] * real[..., None])[:, :, None]  # (B, A, 1, 3), every past step
+    neighbors[..., NeighborFeature.VEHICLE : NeighborFeature.BICYCLE + 1] = typed
+    converted = with_motion_prior(model, "kinematic_fan_by_type").eval()
+    assert converted.motion_prior == "kinematic_fan_by_type"
+    heads = [converted.decoder.initial_predictor.predictor] + [s.decoder for s in converted.decoder.interaction_stage]
+    with torch.no_grad():  # score heads that favour no mode: the logits are the prior's alone
+        for head in heads:
+            head.score[-1].weight.zero_()
+            head.score[-1].bias.zero_()
+        outputs, _ = converted(typed_inputs)
+    current = torch.cat([typed_inputs["ego_agent_past"][:, None, -1, :5], neighbors[:, :10, -1, :5]], 1)
+    standing = torch.linalg.norm(current[..., 3:5], dim=-1) <= KINEMATIC_FAN_STANDING_BELOW_MPS
+    kind = torch.cat([torch.zeros(2, 1, dtype=torch.long), kinds[None, :10].expand(2, -1)], 1)  # the ego: a vehicle
+    moving_prior = torch.tensor(KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE)[kind]
+    standing_prior = torch.tensor(KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR_BY_TYPE)[kind]
+    expected = torch.where(standing[..., None], standing_prior, moving_prior)
+    valid = outputs["agent_valid"]
+    assert bool((valid & (kind == 1) & ~standing).any())  # a walking pedestrian among them
+    for level in range(3):
+        assert torch.allclose(outputs[f"level_{level}_scores"][valid], expected[valid], atol=1e-6), level
+    walking = valid & (kind == 1) & ~standing
+    # a walker's least likely paths are the accelerating and the hard-braking ones, unlike a car's
+    assert bool((outputs["level_2_scores"][walking].argsort(-1)[:, :2].sort(-1).values == torch.tensor([2, 5])).all())
+    for table in (KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE, KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR_BY_TYPE):
+        assert torch.allclose(torch.tensor(table).exp().sum(-1), torch.ones(len(AGENT_TYPE_NAMES)), atol=0.01)
+    with pytest.raises(ValueError, match="types"):
+        mode_score_prior(current, "kinematic_fan_by_type")
+    path = tmp_path / "typed.pth"
+    torch.save(converted.state_dict(), path)
+    assert architecture_of(read_state_dict(path))["motion_prior"] == "kinematic_fan_by_type"
+    with torch.no_grad():
+        again, _ = load_gameformer(path)(typed_inputs)
+    assert torch.equal(again["level_2_scores"], outputs["level_2_scores"])

@@ -35,6 +35,10 @@ class NeighborFeature(IntEnum):
     BICYCLE = 10
 
 
+#: The agent types of the neighbours' one-hot (:class:`NeighborFeature` ``VEHICLE`` .. ``BICYCLE``), in its order.
+AGENT_TYPE_NAMES = ("vehicle", "pedestrian", "bicycle")
+
+
 class LaneFeature(IntEnum):
     """``map_lanes (40, 50, 7)``: centre-line points in the ego frame, segment heading, traffic light one-hot."""
 

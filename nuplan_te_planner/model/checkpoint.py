@@ -141,8 +141,14 @@ def read_state_dict(path: Union[str, os.PathLike], sha256: Optional[str] = None)
 CONSTANT_VELOCITY_PRIOR_KEY = "decoder.constant_velocity_prior"
 #: The buffer that marks a decoder trained with the kinematic-fan motion prior.
 KINEMATIC_FAN_PRIOR_KEY = "decoder.kinematic_fan_prior"
+#: The buffer that marks a decoder trained with the kinematic-fan motion prior and mode scores per agent type.
+KINEMATIC_FAN_BY_TYPE_PRIOR_KEY = "decoder.kinematic_fan_by_type_prior"
 #: Each motion prior but ``"none"`` and the state-dict key of the buffer that marks it.
-MOTION_PRIOR_KEYS = {"constant_velocity": CONSTANT_VELOCITY_PRIOR_KEY, "kinematic_fan": KINEMATIC_FAN_PRIOR_KEY}
+MOTION_PRIOR_KEYS = {
+    "constant_velocity": CONSTANT_VELOCITY_PRIOR_KEY,
+    "kinematic_fan": KINEMATIC_FAN_PRIOR_KEY,
+    "kinematic_fan_by_type": KINEMATIC_FAN_BY_TYPE_PRIOR_KEY,
+}
 
 
 def motion_prior_of(state_dict: Mapping[str, torch.Tensor]) -> str:

@@ -30,11 +30,13 @@ from typing import Dict, Optional, Sequence, Tuple
 import torch
 from torch import nn
 
+from nuplan_te_planner.features.layout import NeighborFeature
 from nuplan_te_planner.model.gate import GateConfig, TrajectoryEntropyGate
 from nuplan_te_planner.model.modules import (
     FUTURE_DT_S,
     FUTURE_STEPS,
     KINEMATIC_FAN_MODES,
+    KINEMATIC_FAN_PRIORS,
     MOTION_PRIORS,
     AgentEncoder,
     CrossTransformer,
@@ -106,7 +108,18 @@ class Encoder(nn.Module):
         encoding = tokens
         for layer in self.fusion_encoder.layers:
             encoding = transformer_encoder_layer(layer, encoding, mask)
-        return {"actors": actors, "encoding": encoding, "mask": mask, "route_lanes": inputs["route_lanes"]}
+        # the type one-hot of every actor (vehicle, pedestrian, bicycle): the ego is a vehicle
+        neighbor_types = neighbors[:, :, -1, NeighborFeature.VEHICLE : NeighborFeature.BICYCLE + 1]  # (B, A, 3)
+        ego_type = torch.zeros_like(neighbor_types[:, :1])
+        ego_type[..., 0] = 1.0
+        actor_types = torch.cat([ego_type, neighbor_types], dim=1)
+        return {
+            "actors": actors,
+            "actor_types": actor_types,  # (B, 1 + A, 3)
+            "encoding": encoding,
+            "mask": mask,
+            "route_lanes": inputs["route_lanes"],
+        }
 
 
 def _kept_prefix(real: torch.Tensor, minimum: int) -> int:
@@ -306,8 +319,10 @@ class Decoder(nn.Module):
     instead of its current position (:func:`~nuplan_te_planner.model.modules.trajectory_anchor`);
     ``"kinematic_fan"`` makes mode m's means offsets from the m-th path of a fixed kinematic fan
     (:func:`~nuplan_te_planner.model.modules.kinematic_fan_anchor`; 6 modes) and its logits offsets from the
-    fan's log-prior (:func:`~nuplan_te_planner.model.modules.kinematic_fan_score_prior`). Such a decoder holds a
-    ``constant_velocity_prior`` or ``kinematic_fan_prior`` buffer, so that its state dict says so (and
+    fan's log-prior (:func:`~nuplan_te_planner.model.modules.kinematic_fan_score_prior`);
+    ``"kinematic_fan_by_type"`` the same paths with the log-prior of each agent's type. Such a decoder holds a
+    ``constant_velocity_prior``, ``kinematic_fan_prior`` or ``kinematic_fan_by_type_prior`` buffer, so that its
+    state dict says so (and
     GameFormer-Planner's code refuses it rather than misreading it).
     """
 
@@ -324,8 +339,8 @@ class Decoder(nn.Module):
             raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, not {motion_prior!r}")
         self.levels = levels
         self.modalities = modalities
-        if motion_prior == "kinematic_fan" and modalities != len(KINEMATIC_FAN_MODES):
-            raise ValueError(f"the kinematic_fan prior has {len(KINEMATIC_FAN_MODES)} modes, not {modalities}")
+        if motion_prior in KINEMATIC_FAN_PRIORS and modalities != len(KINEMATIC_FAN_MODES):
+            raise ValueError(f"the {motion_prior} prior has {len(KINEMATIC_FAN_MODES)} modes, not {modalities}")
         self.motion_prior = motion_prior
         if motion_prior != "none":  # the state dict says which prior the heads' means are offsets from
             self.register_buffer(f"{motion_prior}_prior", torch.ones((), dtype=torch.bool))
@@ -339,7 +354,7 @@ class Decoder(nn.Module):
         current_states = encoder_outputs["actors"][:, :n, -1]  # (B, N, 5)
         current_xy = current_states[..., :2]
         anchor_xy = trajectory_anchor(current_states, self.motion_prior)  # (B, N, 1 or M, 1 or T, 2)
-        score_prior = mode_score_prior(current_states, self.motion_prior)  # (B, N, M) or None
+        score_prior = mode_score_prior(current_states, self.motion_prior, encoder_outputs["actor_types"][:, :n])
         encoding, mask = encoder_outputs["encoding"], encoder_outputs["mask"]
         valid = ~mask[:, :n]
         valid[:, 0] = True  # the ego is always decoded: its plan is the product

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from nuplan_te_planner.features.layout import AGENT_TYPE_NAMES
 from nuplan_te_planner.model.precision import has_native_bf16
 
 #: Future horizon of GameFormer-Planner's heads: 80 steps of 0.1 s.
@@ -24,8 +25,11 @@ FUTURE_DT_S = 0.1
 MAP_SEGMENT_POINTS = 10
 #: What the decoders' Gaussian means are offsets from (:func:`trajectory_anchor`): ``"none"``, the agent's current
 #: position (GameFormer-Planner); ``"constant_velocity"``, the agent's constant-velocity path (every mode);
-#: ``"kinematic_fan"``, one kinematic path per mode (:func:`kinematic_fan_anchor`).
-MOTION_PRIORS = ("none", "constant_velocity", "kinematic_fan")
+#: ``"kinematic_fan"``, one kinematic path per mode (:func:`kinematic_fan_anchor`); ``"kinematic_fan_by_type"``, the
+#: same paths with mode scores from a prior per agent type (:data:`KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE`).
+MOTION_PRIORS = ("none", "constant_velocity", "kinematic_fan", "kinematic_fan_by_type")
+#: The priors whose means are offsets from the kinematic fan's paths (they differ in the mode scores' prior).
+KINEMATIC_FAN_PRIORS = ("kinematic_fan", "kinematic_fan_by_type")
 #: The modes of the ``"kinematic_fan"`` prior, one (longitudinal acceleration [m/s^2], yaw rate [rad/s]) pair per
 #: mode, from the current speed along the direction of travel (speed never below 0): constant velocity, gentle
 #: braking, gentle acceleration, a left and a right arc, hard braking. Chosen among six fans on training and
@@ -58,6 +62,22 @@ KINEMATIC_FAN_MODE_LOG_PRIOR = (-0.60, -2.01, -1.31, -4.19, -4.42, -4.02)
 #: agents drive. Measured on the neighbours of the 18,470 training frames of recorded logs and Synth14
 #: (docs/design.md).
 KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR = (-0.47, -1.96, -2.19, -2.81, -2.96, -4.56)
+#: The ``"kinematic_fan_by_type"`` prior: the same counts per agent type (rows: :data:`AGENT_TYPE_NAMES`), with one
+#: added to every count (Laplace), on the neighbours of the same 18,470 training frames (87,956 / 2,895 / 811 moving
+#: vehicles / pedestrians / cyclists). Pooled, the vehicles' frequencies (NGSIM's stop-and-go traffic: gentle
+#: acceleration the best for 28% of moving vehicles) became every pedestrian's prior, where accelerating is the best
+#: path for 2 of 2,895 walkers: the most likely mode of a walking pedestrian then was accelerating to a run.
+KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE = (
+    (-0.62, -1.97, -1.26, -4.33, -4.62, -3.97),
+    (-0.17, -5.67, -6.87, -2.52, -2.64, -7.97),
+    (-0.06, -3.61, -5.61, -5.10, -3.87, -6.71),
+)
+#: ... and for standing agents (6,921 / 655 / 120: a standing pedestrian stops or sets off rather than creeps on).
+KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR_BY_TYPE = (
+    (-0.41, -2.20, -2.41, -2.73, -2.85, -4.42),
+    (-1.66, -0.86, -1.01, -4.01, -6.49, -6.49),
+    (-0.53, -0.97, -4.84, -4.84, -4.84, -4.84),
+)
 
 
 def is_standing(current_states: torch.Tensor) -> torch.Tensor:
@@ -93,22 +113,42 @@ def kinematic_fan_anchor(current_states: torch.Tensor, times_s: torch.Tensor) ->
     return current_states[..., None, None, :2] + torch.cumsum(steps, dim=-2)
 
 
-def kinematic_fan_score_prior(current_states: torch.Tensor) -> torch.Tensor:
+def kinematic_fan_score_prior(current_states: torch.Tensor, agent_types: Optional[torch.Tensor] = None) -> torch.Tensor:
     """``(..., >=5)`` current (x, y, heading, vx, vy) -> ``(..., 6)`` the log-prior of each path of
     :func:`kinematic_fan_anchor` (:data:`KINEMATIC_FAN_MODE_LOG_PRIOR`, or
-    :data:`KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR` for an agent slower than :data:`KINEMATIC_FAN_STANDING_BELOW_MPS`)."""
+    :data:`KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR` for an agent slower than :data:`KINEMATIC_FAN_STANDING_BELOW_MPS`).
+
+    :param agent_types: ``(..., 3)`` type one-hot (:data:`AGENT_TYPE_NAMES`): the rows of
+        :data:`KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE` / :data:`KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR_BY_TYPE` instead
+        (an agent without a type, padding, gets the vehicles')."""
     dtype, device = current_states.dtype, current_states.device
     standing = is_standing(current_states)
-    moving_prior = torch.tensor(KINEMATIC_FAN_MODE_LOG_PRIOR, dtype=dtype, device=device)
-    standing_prior = torch.tensor(KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR, dtype=dtype, device=device)
+    if agent_types is None:
+        moving_prior = torch.tensor(KINEMATIC_FAN_MODE_LOG_PRIOR, dtype=dtype, device=device)
+        standing_prior = torch.tensor(KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR, dtype=dtype, device=device)
+        return torch.where(standing[..., None], standing_prior, moving_prior)
+    if agent_types.shape[-1] != len(AGENT_TYPE_NAMES):
+        raise ValueError(
+            f"agent_types must end in a {len(AGENT_TYPE_NAMES)}-way one-hot, got {tuple(agent_types.shape)}"
+        )
+    kind = torch.where(agent_types.amax(-1) > 0.5, agent_types.argmax(-1), torch.zeros_like(agent_types[..., 0]).long())
+    moving_prior = torch.tensor(KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE, dtype=dtype, device=device)[kind]
+    standing_prior = torch.tensor(KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR_BY_TYPE, dtype=dtype, device=device)[kind]
     return torch.where(standing[..., None], standing_prior, moving_prior)
 
 
-def mode_score_prior(current_states: torch.Tensor, motion_prior: str) -> Optional[torch.Tensor]:
+def mode_score_prior(
+    current_states: torch.Tensor, motion_prior: str, agent_types: Optional[torch.Tensor] = None
+) -> Optional[torch.Tensor]:
     """What the decoders' mode logits are offsets from: ``(..., 6)`` :func:`kinematic_fan_score_prior` for
-    ``"kinematic_fan"``, None (no offset) for the other :data:`MOTION_PRIORS`."""
+    ``"kinematic_fan"`` (pooled) and ``"kinematic_fan_by_type"`` (per type of ``agent_types`` ``(..., 3)``, which it
+    needs), None (no offset) for the other :data:`MOTION_PRIORS`."""
     if motion_prior not in MOTION_PRIORS:
         raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, not {motion_prior!r}")
+    if motion_prior == "kinematic_fan_by_type":
+        if agent_types is None:
+            raise ValueError("the kinematic_fan_by_type prior needs the agents' types")
+        return kinematic_fan_score_prior(current_states, agent_types)
     return kinematic_fan_score_prior(current_states) if motion_prior == "kinematic_fan" else None
 
 
@@ -119,7 +159,7 @@ def trajectory_anchor(current_states: torch.Tensor, motion_prior: str) -> torch.
     :param motion_prior: one of :data:`MOTION_PRIORS`.
     :return: ``(..., 1, 1, 2)`` the current position for ``"none"``; ``(..., 1, 80, 2)`` the positions at 0.1 .. 8 s
         of an agent that keeps its current velocity for ``"constant_velocity"`` (the constant-velocity baseline),
-        the same for every mode; ``(..., 6, 80, 2)`` one path per mode for ``"kinematic_fan"``
+        the same for every mode; ``(..., 6, 80, 2)`` one path per mode for :data:`KINEMATIC_FAN_PRIORS`
         (:func:`kinematic_fan_anchor`). The second-last but one axis broadcasts over the modes.
     """
     if motion_prior not in MOTION_PRIORS:
@@ -128,7 +168,7 @@ def trajectory_anchor(current_states: torch.Tensor, motion_prior: str) -> torch.
     if motion_prior == "none":
         return current_xy
     times_s = torch.arange(1, FUTURE_STEPS + 1, dtype=current_states.dtype, device=current_states.device) * FUTURE_DT_S
-    if motion_prior == "kinematic_fan":
+    if motion_prior in KINEMATIC_FAN_PRIORS:
         return kinematic_fan_anchor(current_states, times_s)
     return current_xy + current_states[..., None, None, 3:5] * times_s[:, None]
 

@@ -50,7 +50,7 @@ from torch import nn
 
 from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES
-from nuplan_te_planner.features.layout import NeighborFeature
+from nuplan_te_planner.features.layout import AGENT_TYPE_NAMES, NeighborFeature
 from nuplan_te_planner.model import GameFormer, load_gameformer
 from nuplan_te_planner.model.checkpoint import MOTION_PRIOR_KEYS, architecture_of, read_state_dict
 from nuplan_te_planner.model.modules import MOTION_PRIORS, kinematic_fan_anchor
@@ -400,7 +400,7 @@ class EpochBatches(torch.utils.data.Sampler):
 #: A neighbour "moves" when its last logged future position is at least this far from its current one [m].
 MOVING_THRESHOLD_M = 2.0
 #: The agent types of the ``*_{type}_`` metric groups (``neighbor_types``), in the features' one-hot order.
-AGENT_TYPE_GROUPS = ("vehicle", "pedestrian", "bicycle")
+AGENT_TYPE_GROUPS = AGENT_TYPE_NAMES
 
 
 def _masked_errors(error: torch.Tensor, valid: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
