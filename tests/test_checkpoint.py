@@ -263,7 +263,7 @@ def test_a_kinematic_fan_model_scores_its_modes_from_how_often_each_path_is_the_
 
 
 def test_a_kinematic_fan_by_type_model_scores_each_agent_from_its_own_type(tmp_path, model, inputs):
-    from nuplan_te_planner.features.layout import AGENT_TYPE_NAMES, NeighborFeature
+    from nuplan_te_planner.features.layout import AGENT_TYPE_COLUMNS, AGENT_TYPE_NAMES
     from nuplan_te_planner.model.checkpoint import architecture_of, read_state_dict
     from nuplan_te_planner.model.modules import (
         KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE,
@@ -279,7 +279,7 @@ def test_a_kinematic_fan_by_type_model_scores_each_agent_from_its_own_type(tmp_p
     one_hot = torch.nn.functional.one_hot(kinds, len(AGENT_TYPE_NAMES)).to(neighbors.dtype)
     real = neighbors[..., :5].abs().sum((-1, -2)) > 0  # (B, A) padding keeps no type
     typed = (one_hot[None] * real[..., None])[:, :, None]  # (B, A, 1, 3), every past step
-    neighbors[..., NeighborFeature.VEHICLE : NeighborFeature.BICYCLE + 1] = typed
+    neighbors[..., AGENT_TYPE_COLUMNS] = typed
     converted = with_motion_prior(model, "kinematic_fan_by_type").eval()
     assert converted.motion_prior == "kinematic_fan_by_type"
     heads = [converted.decoder.initial_predictor.predictor] + [s.decoder for s in converted.decoder.interaction_stage]

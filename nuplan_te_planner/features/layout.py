@@ -35,8 +35,10 @@ class NeighborFeature(IntEnum):
     BICYCLE = 10
 
 
-#: The agent types of the neighbours' one-hot (:class:`NeighborFeature` ``VEHICLE`` .. ``BICYCLE``), in its order.
+#: The agent types of the neighbours' one-hot (:class:`NeighborFeature` ``VEHICLE`` .. ``BICYCLE``), in its order ...
 AGENT_TYPE_NAMES = ("vehicle", "pedestrian", "bicycle")
+#: ... and where it lies on the last axis of ``neighbor_agents_past``.
+AGENT_TYPE_COLUMNS = slice(int(NeighborFeature.VEHICLE), int(NeighborFeature.BICYCLE) + 1)
 
 
 class LaneFeature(IntEnum):

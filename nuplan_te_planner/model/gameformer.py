@@ -30,7 +30,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import torch
 from torch import nn
 
-from nuplan_te_planner.features.layout import NeighborFeature
+from nuplan_te_planner.features.layout import AGENT_TYPE_COLUMNS
 from nuplan_te_planner.model.gate import GateConfig, TrajectoryEntropyGate
 from nuplan_te_planner.model.modules import (
     FUTURE_DT_S,
@@ -109,7 +109,7 @@ class Encoder(nn.Module):
         for layer in self.fusion_encoder.layers:
             encoding = transformer_encoder_layer(layer, encoding, mask)
         # the type one-hot of every actor (vehicle, pedestrian, bicycle): the ego is a vehicle
-        neighbor_types = neighbors[:, :, -1, NeighborFeature.VEHICLE : NeighborFeature.BICYCLE + 1]  # (B, A, 3)
+        neighbor_types = neighbors[:, :, -1, AGENT_TYPE_COLUMNS]  # (B, A, 3)
         ego_type = torch.zeros_like(neighbor_types[:, :1])
         ego_type[..., 0] = 1.0
         actor_types = torch.cat([ego_type, neighbor_types], dim=1)

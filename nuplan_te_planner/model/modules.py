@@ -131,7 +131,7 @@ def kinematic_fan_score_prior(current_states: torch.Tensor, agent_types: Optiona
         raise ValueError(
             f"agent_types must end in a {len(AGENT_TYPE_NAMES)}-way one-hot, got {tuple(agent_types.shape)}"
         )
-    kind = torch.where(agent_types.amax(-1) > 0.5, agent_types.argmax(-1), torch.zeros_like(agent_types[..., 0]).long())
+    kind = agent_types.argmax(-1)  # an all-zero row (padding) gives 0: the vehicles' row
     moving_prior = torch.tensor(KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE, dtype=dtype, device=device)[kind]
     standing_prior = torch.tensor(KINEMATIC_FAN_STANDING_MODE_LOG_PRIOR_BY_TYPE, dtype=dtype, device=device)[kind]
     return torch.where(standing[..., None], standing_prior, moving_prior)

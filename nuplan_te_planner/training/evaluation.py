@@ -15,10 +15,11 @@ import csv
 import os
 from typing import Dict, List, Optional, Sequence
 
+from nuplan_te_planner.features.layout import AGENT_TYPE_NAMES
 from nuplan_te_planner.model import GameFormer
 from nuplan_te_planner.training.reallog_samples import MANIFEST
 from nuplan_te_planner.training.samples import SampleFiles, scenario_type_of
-from nuplan_te_planner.training.trainer import AGENT_TYPE_GROUPS, constant_velocity_metrics, evaluate
+from nuplan_te_planner.training.trainer import constant_velocity_metrics, evaluate
 
 #: (metric key, column title): the plan head, the neighbours' best of 6 and most likely mode, all and moving ones.
 COLUMNS = (
@@ -134,7 +135,7 @@ def format_type_rows(rows: Sequence[dict]) -> str:
     ]
     nan = float("nan")
     for row in rows:
-        for kind in AGENT_TYPE_GROUPS:
+        for kind in AGENT_TYPE_NAMES:
             agents = row["model"].get(f"predictor_{kind}_agents", 0.0)
             if not agents:
                 continue

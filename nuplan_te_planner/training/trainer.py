@@ -50,7 +50,7 @@ from torch import nn
 
 from nuplan_te_planner.angles import wrap_angle
 from nuplan_te_planner.features import INPUT_NAMES
-from nuplan_te_planner.features.layout import AGENT_TYPE_NAMES, NeighborFeature
+from nuplan_te_planner.features.layout import AGENT_TYPE_COLUMNS, AGENT_TYPE_NAMES
 from nuplan_te_planner.model import GameFormer, load_gameformer
 from nuplan_te_planner.model.checkpoint import MOTION_PRIOR_KEYS, architecture_of, read_state_dict
 from nuplan_te_planner.model.modules import MOTION_PRIORS, kinematic_fan_anchor
@@ -399,8 +399,6 @@ class EpochBatches(torch.utils.data.Sampler):
 
 #: A neighbour "moves" when its last logged future position is at least this far from its current one [m].
 MOVING_THRESHOLD_M = 2.0
-#: The agent types of the ``*_{type}_`` metric groups (``neighbor_types``), in the features' one-hot order.
-AGENT_TYPE_GROUPS = AGENT_TYPE_NAMES
 
 
 def _masked_errors(error: torch.Tensor, valid: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -437,7 +435,7 @@ def motion_metrics(
     :param neighbor_current: ``(B, >= N - 1, 2)`` the neighbours' current positions: ``moving_*`` metrics of the
         neighbours whose last logged future position is at least :data:`MOVING_THRESHOLD_M` from it.
     :param neighbor_types: ``(B, >= N - 1, 3)`` the neighbours' type one-hot (vehicle, pedestrian, bicycle, the
-        features' order): ``{type}_*`` metrics of each type of :data:`AGENT_TYPE_GROUPS` too.
+        features' order): ``{type}_*`` metrics of each type of :data:`AGENT_TYPE_NAMES` too.
 
     Sums and counts, so that batches can be pooled: the values are totals, ``*_n`` the counts.
     """
@@ -477,7 +475,7 @@ def motion_metrics(
         travel = torch.linalg.norm(last_position[:, :, 0] - neighbor_current[:, : n - 1, :2].float(), dim=-1)
         groups["moving_"] = travel >= MOVING_THRESHOLD_M
     if neighbor_types is not None:
-        for column, kind in enumerate(AGENT_TYPE_GROUPS):
+        for column, kind in enumerate(AGENT_TYPE_NAMES):
             groups[f"{kind}_"] = neighbor_types[:, : n - 1, column] > 0.5
     modes = {"predictor_": best} if likely is None else {"predictor_": best, "predictor_likely_": likely}
     for prefix, mode in modes.items():
@@ -506,7 +504,7 @@ def _add(totals: Dict[str, float], values: Dict[str, float]) -> None:
 
 #: The neighbour groups of :func:`motion_metrics` (best mode / most likely mode, all / moving neighbours / each type).
 PREDICTOR_GROUPS = ("predictor_", "predictor_moving_", "predictor_likely_", "predictor_likely_moving_") + tuple(
-    f"predictor_{likely}{kind}_" for likely in ("", "likely_") for kind in AGENT_TYPE_GROUPS
+    f"predictor_{likely}{kind}_" for likely in ("", "likely_") for kind in AGENT_TYPE_NAMES
 )
 
 
@@ -525,7 +523,7 @@ def _pool(total: Dict[str, float]) -> Dict[str, float]:
         out[f"{name}fde"] = total[f"{name}fde"] / max(total[f"{name}fde_n"], 1.0)
         if f"{name}miss" in total:
             out[f"{name}miss_rate"] = total[f"{name}miss"] / max(total[f"{name}fde_n"], 1.0)
-        if any(name.endswith(f"_{kind}_") for kind in AGENT_TYPE_GROUPS):
+        if any(name.endswith(f"_{kind}_") for kind in AGENT_TYPE_NAMES):
             out[f"{name}agents"] = total[f"{name}fde_n"]  # how many neighbours of the type (with a logged end)
     if "plan_clamped" in total:
         out["plan_clamped"] = total["plan_clamped"] / max(total["plan_clamped_n"], 1.0)
@@ -564,7 +562,7 @@ def _step(
 
 def _neighbor_types(batch: Dict[str, torch.Tensor]) -> torch.Tensor:
     """``(B, N, 3)`` the neighbours' current type one-hot (vehicle, pedestrian, bicycle)."""
-    return batch["neighbor_agents_past"][:, :, -1, NeighborFeature.VEHICLE : NeighborFeature.BICYCLE + 1]
+    return batch["neighbor_agents_past"][:, :, -1, AGENT_TYPE_COLUMNS]
 
 
 def _batch_metrics(
@@ -596,7 +594,7 @@ def evaluate(
 ) -> Dict[str, float]:
     """Loss, motion metrics and agent-decodes per scene of ``model`` (eval mode, no gradients, its gate as
     configured) over ``samples`` (any dataset of sample dicts: :class:`SampleSet`, :class:`SampleFiles`); with
-    ``by_type`` the neighbours' metrics per agent type too (:data:`AGENT_TYPE_GROUPS`)."""
+    ``by_type`` the neighbours' metrics per agent type too (:data:`AGENT_TYPE_NAMES`)."""
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -661,7 +659,7 @@ def constant_velocity_metrics(
     """:func:`evaluate`'s motion metrics of the constant-velocity baseline on ``samples``: every agent keeps its
     current velocity (ego frame) for 8 s, the ego along its current heading; one mode each. ``fan`` (one of
     :data:`FIXED_FANS`): the neighbours get that fan's six modes instead (best of six; the most likely is mode 0).
-    ``by_type``: the neighbours' metrics per agent type too (:data:`AGENT_TYPE_GROUPS`)."""
+    ``by_type``: the neighbours' metrics per agent type too (:data:`AGENT_TYPE_NAMES`)."""
     if fan is not None and fan not in FIXED_FANS:
         raise ValueError(f"fan must be one of {FIXED_FANS} or None, not {fan!r}")
     totals: Dict[str, float] = {}
