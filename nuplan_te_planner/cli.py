@@ -457,7 +457,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     from nuplan_te_planner.model import GameFormer, GateConfig, load_gameformer
     from nuplan_te_planner.model.checkpoint import resolve_checkpoint
     from nuplan_te_planner.training import SampleFiles, calibrate_thresholds, evaluate
-    from nuplan_te_planner.training.calibration import entropy_per_level
+    from nuplan_te_planner.training.calibration import per_level_statistics
     from nuplan_te_planner.training.trainer import constant_velocity_metrics
 
     gate = GateConfig(freeze_ego=args.freeze_ego, normalization=args.normalization)
@@ -471,12 +471,18 @@ def _calibrate(args: argparse.Namespace) -> int:
     rows = {"gate off": None, "calibrated": result.thresholds}
     if args.compare:
         rows[f"{args.compare}"] = _thresholds(args.compare)
-    levels = entropy_per_level(model, samples)
+    levels = per_level_statistics(model, samples)
     print(
-        "TE of the neighbours per game level, gate off: "
-        + ", ".join(f"level {k} median {te['median']:.4g} mean {te['mean']:.4g}" for k, te in enumerate(levels))
-        + f" ({levels[0]['count']} neighbours)"
+        f"\nThe neighbours per game level, gate off ({levels[0]['count']} neighbours; best-of-6 ADE of the "
+        f"{levels[0]['ade_count']} with a logged future; the cost of freezing an agent at a level: its best-of-6 ADE "
+        "there minus the last level's):\n"
+        "| level | TE median | TE mean | best-of-6 ADE m | rank correlation of TE and the cost of freezing |\n"
+        "| ---: | ---: | ---: | ---: | ---: |"
     )
+    for k, row in enumerate(levels):
+        correlation = f"{row['te_cost_correlation']:.2f}" if "te_cost_correlation" in row else "(last level)"
+        print(f"| {k} | {row['median']:.4g} | {row['mean']:.4g} | {row['min_ade_m']:.3f} | {correlation} |")
+    print()
     columns = ("agent-decodes per scene", "planner ADE m", "planner FDE m", "predictor ADE m", "predictor FDE m")
     print("| gate | " + " | ".join(columns) + " | miss rate |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")

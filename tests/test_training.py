@@ -437,6 +437,37 @@ def test_calibrated_thresholds_freeze_the_asked_share(tiny_set):
         calibrate_thresholds(model, tiny_set, [0.5, 1.5])
 
 
+def test_per_level_statistics_give_what_freezing_at_a_level_would_cost(tiny_set):
+    from nuplan_te_planner.model import GameFormer, GateConfig
+    from nuplan_te_planner.training.calibration import per_level_statistics
+
+    torch.manual_seed(0)
+    model = GameFormer(gate=GateConfig(thresholds=(1.0, 2.0), normalization="final")).eval()
+    rows = per_level_statistics(model, tiny_set, batch_size=3)
+    assert model.gate.config.thresholds == (1.0, 2.0)  # the model's own gate is left as it was
+    assert len(rows) == 3 and rows[0]["count"] >= rows[0]["ade_count"] >= 4
+    assert "te_cost_correlation" in rows[1] and "te_cost_correlation" not in rows[2]
+    assert -1.0 <= rows[0]["te_cost_correlation"] <= 1.0
+    model.set_thresholds(None)
+    assert rows[2]["min_ade_m"] == pytest.approx(evaluate(model, tiny_set)["predictor_ade"], rel=1e-5)
+    # every neighbour frozen before level 1: the gated model's neighbours answer with their level-0 modes
+    model.set_thresholds([math.inf, math.inf])
+    assert rows[0]["min_ade_m"] == pytest.approx(evaluate(model, tiny_set)["predictor_ade"], rel=1e-5)
+    assert rows[0]["min_ade_m"] != pytest.approx(rows[2]["min_ade_m"], rel=1e-3)
+
+
+def test_rank_correlation_by_hand():
+    from nuplan_te_planner.training.calibration import rank_correlation
+
+    # ranks 0 1 2 3 and 0 1 3 2: 1 - 6 * 2 / (4 * 15) = 0.8
+    assert rank_correlation(torch.tensor([1.0, 2, 3, 4]), torch.tensor([10.0, 20, 40, 30])) == pytest.approx(0.8)
+    assert rank_correlation(torch.tensor([1.0, 2, 3]), torch.tensor([3.0, 2, 1])) == pytest.approx(-1.0)
+    assert math.isnan(rank_correlation(torch.tensor([1.0, 2]), torch.tensor([5.0, 5.0])))
+    assert math.isnan(rank_correlation(torch.tensor([1.0]), torch.tensor([2.0])))
+    with pytest.raises(ValueError, match="equal lengths"):
+        rank_correlation(torch.tensor([1.0, 2]), torch.tensor([1.0]))
+
+
 def test_cli_calibrate(tmp_path, capsys):
     directory = tmp_path / "samples"
     scenario = generate("stopping_with_lead", 1000)
@@ -445,7 +476,10 @@ def test_cli_calibrate(tmp_path, capsys):
     assert main([*args, "--compare", "30,28"]) == 0
     out = capsys.readouterr().out
     assert "thresholds [" in out and "| calibrated |" in out and "| 30,28 |" in out
-    assert "| constant velocity (one mode) |" in out and "level 2 median" in out
+    assert "| constant velocity (one mode) |" in out
+    levels = [line.split(" | ") for line in out.splitlines() if line.startswith(("| 0 |", "| 1 |", "| 2 |"))]
+    assert len(levels) == 3 and levels[2][-1] == "(last level) |"
+    assert all(float(row[3]) > 0 for row in levels)  # best-of-6 ADE m per level
     assert main([*args, "--by-type"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| stopping_with_lead |")]
     assert len(rows) == 1 and rows[0].split("|")[2].strip() == "2"  # one row per type, with its frames

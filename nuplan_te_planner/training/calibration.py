@@ -18,9 +18,11 @@ from dataclasses import dataclass, replace
 from typing import List, Sequence, Tuple
 
 import torch
+from scipy.stats import spearmanr
 
 from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.model import GameFormer
+from nuplan_te_planner.training.loss import mode_distances, observed_mask
 from nuplan_te_planner.training.samples import iterate_batches
 
 #: Relative margin above the largest TE when every candidate is to be frozen.
@@ -93,29 +95,62 @@ def calibrate_thresholds(
     return Calibration(tuple(chosen), tuple(shares), tuple(counts))
 
 
-def entropy_per_level(model: GameFormer, samples: torch.utils.data.Dataset, batch_size: int = 32) -> List[dict]:
-    """Per game level, the TE of the real neighbours with the gate off (the paper's figure 1): ``median``, ``mean``
-    and ``count``. ``model``'s own gate is left as it was."""
+def rank_correlation(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Spearman's rank correlation of two 1-D tensors of the same length (NaN for fewer than two values or a
+    constant one)."""
+    if len(a) != len(b):
+        raise ValueError(f"rank_correlation needs equal lengths, got {len(a)} and {len(b)}")
+    if len(a) < 2 or bool((a == a[0]).all()) or bool((b == b[0]).all()):
+        return math.nan
+    return float(spearmanr(a.double().numpy(), b.double().numpy())[0])  # [0]: scipy 1.9 returns a plain tuple
+
+
+def per_level_statistics(model: GameFormer, samples: torch.utils.data.Dataset, batch_size: int = 32) -> List[dict]:
+    """Per game level, with the gate off: the real neighbours' TE (the paper's figure 1: ``median``, ``mean``,
+    ``count``); the best-of-6 ADE [m] of those with a logged future (``min_ade_m`` over their logged steps, as
+    :func:`~nuplan_te_planner.training.trainer.evaluate` averages it; ``ade_count`` agents); and for every level but
+    the last, ``te_cost_correlation``: Spearman's rank correlation between an agent's TE at that level and what
+    freezing it there would cost, its best-of-6 ADE at that level minus the last level's. The gate freezes low TE
+    first, so it is cheap where that correlation is high; near 0, TE ranks the agents no better than chance by what
+    the later levels would have mended. ``model``'s own gate is left as it was."""
     original = model.gate.config
     model.eval()
     model.set_gate(replace(original, thresholds=None))
+    levels = model.decoder.levels
+    entropies: List[List[torch.Tensor]] = [[] for _ in range(levels + 1)]
+    scored_entropies: List[List[torch.Tensor]] = [[] for _ in range(levels + 1)]
+    min_ades: List[List[torch.Tensor]] = [[] for _ in range(levels + 1)]
+    steps: List[torch.Tensor] = []
+    device = next(model.parameters()).device
     try:
-        outputs = _forward(model, samples, batch_size)
+        with torch.no_grad():
+            for batch in iterate_batches(samples, batch_size):
+                out = model({k: batch[k].to(device) for k in INPUT_NAMES})[0]
+                neighbors = out["agent_valid"][:, 1:].cpu()
+                truth = batch["neighbor_agents_future"][:, : neighbors.shape[1]].float()
+                observed = observed_mask(truth)
+                logged = neighbors & observed.any(-1)
+                steps.append(observed.sum(-1).double()[logged])
+                for k in range(levels + 1):
+                    entropy = out[f"level_{k}_entropy"][:, 1:].cpu().double()
+                    entropies[k].append(entropy[neighbors])
+                    scored_entropies[k].append(entropy[logged])
+                    distances = mode_distances(out[f"level_{k}_interactions"][:, 1:].cpu().float(), truth, observed)
+                    min_ades[k].append(distances.min(-1).values.double()[logged])
     finally:
         model.set_gate(original)
+    last_ade, weight = torch.cat(min_ades[levels]), torch.cat(steps)
     rows = []
-    for k in range(model.decoder.levels + 1):
-        values = []
-        for out in outputs:
-            neighbors = out["agent_valid"].clone()
-            neighbors[:, 0] = False
-            values.append(out[f"level_{k}_entropy"][neighbors].double())
-        te = torch.cat(values)
-        rows.append(
-            {
-                "median": float(te.median()) if len(te) else math.nan,
-                "mean": float(te.mean()) if len(te) else math.nan,
-                "count": int(len(te)),
-            }
-        )
+    for k in range(levels + 1):
+        te, ade = torch.cat(entropies[k]), torch.cat(min_ades[k])
+        row = {
+            "median": float(te.median()) if len(te) else math.nan,
+            "mean": float(te.mean()) if len(te) else math.nan,
+            "count": int(len(te)),
+            "min_ade_m": float((ade * weight).sum() / weight.sum()) if len(ade) else math.nan,
+            "ade_count": int(len(ade)),
+        }
+        if k < levels:
+            row["te_cost_correlation"] = rank_correlation(torch.cat(scored_entropies[k]), ade - last_ade)
+        rows.append(row)
     return rows
