@@ -516,7 +516,12 @@ def _evaluate(args: argparse.Namespace) -> int:
     from nuplan_te_planner.model import load_gameformer
     from nuplan_te_planner.model.checkpoint import resolve_checkpoint
     from nuplan_te_planner.training import SampleFiles
-    from nuplan_te_planner.training.evaluation import evaluation_rows, format_rows, format_type_rows
+    from nuplan_te_planner.training.evaluation import (
+        evaluation_rows,
+        format_behaviour_rows,
+        format_rows,
+        format_type_rows,
+    )
 
     path = resolve_checkpoint(args.checkpoint)
     if path is None:
@@ -530,6 +535,11 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(format_rows(rows))
     print("\nThe neighbours per agent type (gate as above):\n")
     print(format_type_rows(rows))
+    print(
+        "\nThe plan head per logged ego behaviour (its mean speed over the logged future against its current "
+        "speed, +-1 m/s):\n"
+    )
+    print(format_behaviour_rows(rows))
     return 0
 
 

@@ -196,6 +196,35 @@ def test_metrics_average_the_logged_steps_and_split_moving_neighbours():
     assert typed["predictor_likely_pedestrian_ade"] / 80 == pytest.approx(3) and typed["predictor_pedestrian_ade"] == 0
 
 
+def test_the_plan_metrics_per_logged_ego_behaviour_by_hand():
+    from nuplan_te_planner.training.trainer import ego_behaviours
+
+    t = torch.arange(1, 81, dtype=torch.float32) * 0.1
+    future = torch.zeros(4, 80, 3)
+    future[0, :, 0] = 10.0 * t  # holds 10 m/s
+    future[1, :, 0] = 10.0 * t + 0.5 * t**2  # 10 m/s + 1 m/s^2: a mean 12 m/s over the logged 4 s
+    future[2, :, 1] = 6.0 * t  # 6 m/s sideways in the ego frame (a path's length, not its x), from 8 m/s
+    future[3, :, 0] = 10.0 * t  # logged for 0 steps
+    valid = torch.ones(4, 80, dtype=torch.bool)
+    valid[3] = False
+    valid[1, 40:] = False
+    current = torch.zeros(4, 5)
+    current[:, 3] = torch.tensor([10.0, 10.0, 8.0, 10.0])
+    groups = ego_behaviours(current, future, valid)
+    assert groups["steady"].tolist() == [True, False, False, False]
+    assert groups["speeding_up"].tolist() == [False, True, False, False]
+    assert groups["slowing"].tolist() == [False, False, True, False]
+    plan = future.clone()
+    plan[:, :, 1] += torch.tensor([1.0, 2.0, 3.0, 4.0])[:, None]  # 1 / 2 / 3 m off the logged path
+    modes, best = torch.zeros(4, 1, 6, 80, 4), torch.zeros(4, 1, dtype=torch.long)
+    neighbors = torch.zeros(4, 0, 80, 3)
+    m = motion_metrics(plan, modes, best, future, neighbors, ego_future_valid=valid, ego_current=current)
+    assert m["planner_n"] == 3 and m["planner_steady_n"] == 1 and m["planner_slowing_n"] == 1
+    assert m["planner_steady_ade"] == pytest.approx(1.0) and m["planner_speeding_up_ade"] == pytest.approx(2.0)
+    assert m["planner_slowing_fde"] == pytest.approx(3.0)
+    assert "planner_steady_ade" not in motion_metrics(plan, modes, best, future, neighbors, ego_future_valid=valid)
+
+
 def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys):
     from nuplan_te_planner.cli import main
 
@@ -210,6 +239,7 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
     assert "| ngsim | 1 | 1 | 0 | 0 |" in printed and "| nuscenes | 1 | 1 | 0 | 0 |" in printed
     assert main(["evaluate", "--samples", str(out / "test")]) == 0
     table, by_type = capsys.readouterr().out.split("The neighbours per agent type")
+    by_type, by_behaviour = by_type.split("The plan head per logged ego behaviour")
     rows = {
         line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("| ") and "---" not in line
     }
@@ -219,6 +249,14 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
     assert ("ngsim", "vehicle") in kinds and ("ngsim", "pedestrian") not in kinds  # NGSIM logs vehicles only
     assert kinds[("all", "vehicle")] == kinds[("ngsim", "vehicle")] + kinds.get(("nuscenes", "vehicle"), 0)
     assert "| plan along-path m (CV, ratio) | plan across-path m (CV, ratio) |" in table  # speed vs path
+    behaviours = [
+        line.split("|")[1:4] for line in by_behaviour.splitlines() if line.startswith("| ") and "---" not in line
+    ]
+    frames = {}
+    for source, behaviour, count in behaviours[1:]:
+        assert behaviour.strip() in ("speeding up", "steady", "slowing")
+        frames[source.strip()] = frames.get(source.strip(), 0) + int(count)
+    assert frames["all"] == frames["ngsim"] + frames.get("nuscenes", 0) == int(rows["all"].split("|")[2])
     assert main(["evaluate", "--samples", str(out / "test"), "--thresholds", "reallogs"]) == 0
     gated = capsys.readouterr().out
     assert "thresholds [135070.5312, 127436.1367]" in gated

@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import csv
 import os
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 from nuplan_te_planner.features.layout import AGENT_TYPE_NAMES
 from nuplan_te_planner.model import GameFormer
 from nuplan_te_planner.training.reallog_samples import MANIFEST
 from nuplan_te_planner.training.samples import SampleFiles, scenario_type_of
-from nuplan_te_planner.training.trainer import constant_velocity_metrics, evaluate
+from nuplan_te_planner.training.trainer import EGO_BEHAVIOURS, constant_velocity_metrics, evaluate
 
 #: (metric key, column title): the plan head, the neighbours' best of 6 and most likely mode, all and moving ones.
 COLUMNS = (
@@ -65,7 +65,8 @@ def evaluation_rows(
     """Per source and for all: ``{"source", "frames", "model": metrics, "cv": metrics, "fan": metrics,
     "prior_fan": metrics}`` (the fan: :func:`~.trainer.kinematic_fan_paths`, six fixed kinematic modes for the
     neighbours; the prior's fan: the paths of the ``kinematic_fan`` motion prior). The model's and constant
-    velocity's metrics hold the neighbours' per agent type too (:func:`format_type_rows`)."""
+    velocity's metrics hold the neighbours' per agent type (:func:`format_type_rows`) and the plan's per logged ego
+    behaviour too (:func:`format_behaviour_rows`)."""
     model.set_thresholds(thresholds)
     groups = samples_by_source(samples)
     if len(groups) > 1:
@@ -74,8 +75,8 @@ def evaluation_rows(
         {
             "source": source,
             "frames": len(group),
-            "model": evaluate(model, group, batch_size, by_type=True),
-            "cv": constant_velocity_metrics(group, by_type=True),
+            "model": evaluate(model, group, batch_size, by_type=True, by_behaviour=True),
+            "cv": constant_velocity_metrics(group, by_type=True, by_behaviour=True),
             "fan": constant_velocity_metrics(group, fan="speed_scaled"),
             "prior_fan": constant_velocity_metrics(group, fan="kinematic_fan"),
         }
@@ -119,29 +120,56 @@ def format_rows(rows: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
-#: (metric key infix, column title) of :func:`format_type_rows`.
-TYPE_COLUMNS = (("predictor_", "best-of-6 ADE"), ("predictor_likely_", "most likely ADE"))
+def _group_table(
+    rows: Sequence[dict],
+    group_title: str,
+    count_title: str,
+    groups: Sequence[str],
+    count_key: str,
+    columns: Sequence[Tuple[str, str]],
+) -> str:
+    """A Markdown table per source and group: the group's count (``count_key`` of the model's metrics, groups with
+    none left out) and per column (metric key, title) the model's value against constant velocity's and the ratio.
+    The keys are format strings of the group's name (``{group}``)."""
+    lines = [
+        f"| source | {group_title} | {count_title} | "
+        + " | ".join(f"{title} m (CV, ratio)" for _, title in columns)
+        + " |",
+        "| --- | --- | ---: |" + " ---: |" * len(columns),
+    ]
+    nan = float("nan")
+    for row in rows:
+        for group in groups:
+            count = row["model"].get(count_key.format(group=group), 0.0)
+            if not count:
+                continue
+            cells = [
+                _ratio_cell(row["model"].get(key.format(group=group), nan), row["cv"].get(key.format(group=group), nan))
+                for key, _ in columns
+            ]
+            label = group.replace("_", " ")
+            lines.append(f"| {row['source']} | {label} | {int(count)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+#: (metric key, column title) of :func:`format_type_rows`.
+TYPE_COLUMNS = (("predictor_{group}_ade", "best-of-6 ADE"), ("predictor_likely_{group}_ade", "most likely ADE"))
 
 
 def format_type_rows(rows: Sequence[dict]) -> str:
     """A Markdown table of the neighbours per source and agent type (types with none left out): how many (with a
     logged end), the best-of-6 and the most likely mode's ADE against constant velocity's and the ratio. A
     forecast that is right for cars and wrong for pedestrians shows here, not in the pooled table."""
-    lines = [
-        "| source | agent type | neighbours | "
-        + " | ".join(f"{title} m (CV, ratio)" for _, title in TYPE_COLUMNS)
-        + " |",
-        "| --- | --- | ---: |" + " ---: |" * len(TYPE_COLUMNS),
-    ]
-    nan = float("nan")
-    for row in rows:
-        for kind in AGENT_TYPE_NAMES:
-            agents = row["model"].get(f"predictor_{kind}_agents", 0.0)
-            if not agents:
-                continue
-            cells = []
-            for infix, _ in TYPE_COLUMNS:
-                model, cv = row["model"].get(f"{infix}{kind}_ade", nan), row["cv"].get(f"{infix}{kind}_ade", nan)
-                cells.append(_ratio_cell(model, cv))
-            lines.append(f"| {row['source']} | {kind} | {int(agents)} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return _group_table(rows, "agent type", "neighbours", AGENT_TYPE_NAMES, "predictor_{group}_agents", TYPE_COLUMNS)
+
+
+#: (metric key, column title) of :func:`format_behaviour_rows`.
+BEHAVIOUR_COLUMNS = (("planner_{group}_ade", "plan ADE"), ("planner_{group}_fde", "plan FDE"))
+
+
+def format_behaviour_rows(rows: Sequence[dict]) -> str:
+    """A Markdown table of the plan head per source and logged ego behaviour (speeding up / steady / slowing over
+    the logged future, :func:`~.trainer.ego_behaviours`; behaviours with no frame left out): frames, the plan's ADE
+    and FDE against a constant-velocity ego's and the ratio. A plan that anticipates speed changes but drifts where
+    the driver holds their speed shows here, not in the pooled table."""
+    return _group_table(rows, "logged ego", "frames", EGO_BEHAVIOURS, "planner_{group}_frames", BEHAVIOUR_COLUMNS)

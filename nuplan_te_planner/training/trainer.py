@@ -400,6 +400,38 @@ class EpochBatches(torch.utils.data.Sampler):
 #: A neighbour "moves" when its last logged future position is at least this far from its current one [m].
 MOVING_THRESHOLD_M = 2.0
 
+#: What the logged ego does over its future (:func:`ego_behaviours`), for the plan head's metrics per behaviour.
+EGO_BEHAVIOURS = ("speeding_up", "steady", "slowing")
+#: The ego speeds up (slows) when its mean speed over the logged future exceeds (falls below) its current speed by
+#: more than this [m/s]; else it is steady.
+EGO_SPEED_CHANGE_MPS = 1.0
+#: The time between two future steps [s].
+FUTURE_STEP_S = 0.1
+
+
+def ego_behaviours(
+    ego_current: torch.Tensor, ego_future: torch.Tensor, ego_future_valid: torch.Tensor
+) -> Dict[str, torch.Tensor]:
+    """Per frame, what the logged ego does (:data:`EGO_BEHAVIOURS`, masks ``(B,)``): its mean speed over the logged
+    future, the length of the logged path from its current position (the ego frame's origin) over the logged time,
+    against its current speed ``|v|`` of ``ego_current (B, >=5)`` (x, y, heading, vx, vy; m/s). A frame without a
+    logged step is in none.
+
+    :param ego_future: ``(B, T, >=2)`` logged positions (ego frame, m), ``ego_future_valid`` ``(B, T)`` bool.
+    """
+    xy = ego_future[..., :2].float()
+    path = torch.cat([torch.zeros_like(xy[:, :1]), xy], dim=1)
+    steps = torch.linalg.norm(path[:, 1:] - path[:, :-1], dim=-1) * ego_future_valid
+    logged = ego_future_valid.sum(-1)
+    mean_speed = steps.sum(-1) / (logged * FUTURE_STEP_S).clamp(min=FUTURE_STEP_S)
+    change = mean_speed - torch.linalg.norm(ego_current[:, 3:5].float(), dim=-1)
+    any_logged = logged > 0
+    return {
+        "speeding_up": any_logged & (change > EGO_SPEED_CHANGE_MPS),
+        "steady": any_logged & (change.abs() <= EGO_SPEED_CHANGE_MPS),
+        "slowing": any_logged & (change < -EGO_SPEED_CHANGE_MPS),
+    }
+
 
 def _masked_errors(error: torch.Tensor, valid: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(..., T)`` errors and validity -> per row: the mean over valid steps, the error at the last valid step, and
@@ -422,6 +454,7 @@ def motion_metrics(
     likely: Optional[torch.Tensor] = None,
     neighbor_current: Optional[torch.Tensor] = None,
     neighbor_types: Optional[torch.Tensor] = None,
+    ego_current: Optional[torch.Tensor] = None,
 ) -> Dict[str, float]:
     """Planner ADE/FDE/AHE/FHE of ``plan (B, T, 3)`` and its mean error along / across the logged path
     (``planner_along_ade`` / ``planner_across_ade``: the components of the position error on the logged heading and
@@ -436,6 +469,8 @@ def motion_metrics(
         neighbours whose last logged future position is at least :data:`MOVING_THRESHOLD_M` from it.
     :param neighbor_types: ``(B, >= N - 1, 3)`` the neighbours' type one-hot (vehicle, pedestrian, bicycle, the
         features' order): ``{type}_*`` metrics of each type of :data:`AGENT_TYPE_NAMES` too.
+    :param ego_current: ``(B, >= 5)`` the ego's current state (x, y, heading, vx, vy; ego frame): the plan's ADE / FDE
+        per logged ego behaviour too (``planner_{behaviour}_*``, :func:`ego_behaviours`).
 
     Sums and counts, so that batches can be pooled: the values are totals, ``*_n`` the counts.
     """
@@ -469,6 +504,12 @@ def motion_metrics(
         "planner_split_n": float(planned.sum()),  # the split's own count: a run resumed from sums without it
         "planner_n": float(planned.sum()),
     }
+    if ego_current is not None:
+        for behaviour, member in ego_behaviours(ego_current, ego_future, ego_future_valid).items():
+            frames = planned & member
+            out[f"planner_{behaviour}_ade"] = float((plan_ade * frames).sum())
+            out[f"planner_{behaviour}_fde"] = float((plan_fde * frames).sum())
+            out[f"planner_{behaviour}_n"] = float(frames.sum())
     groups = {"": torch.ones_like(final)}
     if neighbor_current is not None:
         last_position = truth[..., :2].gather(-2, last_valid_step(observed)[..., None, None].expand(-1, -1, 1, 2))
@@ -516,6 +557,12 @@ def _pool(total: Dict[str, float]) -> Dict[str, float]:
     for name in ("planner_along_ade", "planner_across_ade"):
         if name in total:  # over the steps that summed it (a resumed run's saved sums may lack it)
             out[name] = total[name] / max(total["planner_split_n"], 1.0)
+    for behaviour in EGO_BEHAVIOURS:
+        name = f"planner_{behaviour}_"
+        if f"{name}n" in total:
+            out[f"{name}ade"] = total[f"{name}ade"] / max(total[f"{name}n"], 1.0)
+            out[f"{name}fde"] = total[f"{name}fde"] / max(total[f"{name}n"], 1.0)
+            out[f"{name}frames"] = total[f"{name}n"]
     for name in PREDICTOR_GROUPS:
         if f"{name}ade_n" not in total:
             continue
@@ -566,7 +613,14 @@ def _neighbor_types(batch: Dict[str, torch.Tensor]) -> torch.Tensor:
 
 
 def _batch_metrics(
-    batch, plan, last, best, outputs, likely: Optional[torch.Tensor] = None, by_type: bool = False
+    batch,
+    plan,
+    last,
+    best,
+    outputs,
+    likely: Optional[torch.Tensor] = None,
+    by_type: bool = False,
+    by_behaviour: bool = False,
 ) -> Dict[str, float]:
     return motion_metrics(
         plan.detach(),
@@ -579,6 +633,7 @@ def _batch_metrics(
         likely=likely,
         neighbor_current=batch["neighbor_agents_past"][:, :, -1, :2],
         neighbor_types=_neighbor_types(batch) if by_type else None,
+        ego_current=batch["ego_agent_past"][:, -1] if by_behaviour else None,
     )
 
 
@@ -591,10 +646,12 @@ def evaluate(
     workers: int = 0,
     score_temperature_m: float = 0.0,
     by_type: bool = False,
+    by_behaviour: bool = False,
 ) -> Dict[str, float]:
     """Loss, motion metrics and agent-decodes per scene of ``model`` (eval mode, no gradients, its gate as
     configured) over ``samples`` (any dataset of sample dicts: :class:`SampleSet`, :class:`SampleFiles`); with
-    ``by_type`` the neighbours' metrics per agent type too (:data:`AGENT_TYPE_NAMES`)."""
+    ``by_type`` the neighbours' metrics per agent type too (:data:`AGENT_TYPE_NAMES`), with ``by_behaviour`` the
+    plan's per logged ego behaviour (:data:`EGO_BEHAVIOURS`)."""
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -611,7 +668,7 @@ def evaluate(
                 score_temperature_m=score_temperature_m,
             )
             likely = outputs[f"level_{model.decoder.levels}_scores"].argmax(-1)
-            metrics = _batch_metrics(batch, plan, last, best, outputs, likely, by_type)
+            metrics = _batch_metrics(batch, plan, last, best, outputs, likely, by_type, by_behaviour)
             metrics["agent_decodes"] = float(outputs["agent_decodes"].sum())
             n = len(batch["ego_agent_future"])
             metrics.update(loss=float(terms.total) * n, loss_n=float(n))
@@ -654,12 +711,17 @@ FIXED_FANS = ("speed_scaled", "kinematic_fan")
 
 
 def constant_velocity_metrics(
-    samples: torch.utils.data.Dataset, batch_size: int = 256, fan: Optional[str] = None, by_type: bool = False
+    samples: torch.utils.data.Dataset,
+    batch_size: int = 256,
+    fan: Optional[str] = None,
+    by_type: bool = False,
+    by_behaviour: bool = False,
 ) -> Dict[str, float]:
     """:func:`evaluate`'s motion metrics of the constant-velocity baseline on ``samples``: every agent keeps its
     current velocity (ego frame) for 8 s, the ego along its current heading; one mode each. ``fan`` (one of
     :data:`FIXED_FANS`): the neighbours get that fan's six modes instead (best of six; the most likely is mode 0).
-    ``by_type``: the neighbours' metrics per agent type too (:data:`AGENT_TYPE_NAMES`)."""
+    ``by_type``: the neighbours' metrics per agent type too (:data:`AGENT_TYPE_NAMES`); ``by_behaviour``: the
+    plan's per logged ego behaviour (:data:`EGO_BEHAVIOURS`)."""
     if fan is not None and fan not in FIXED_FANS:
         raise ValueError(f"fan must be one of {FIXED_FANS} or None, not {fan!r}")
     totals: Dict[str, float] = {}
@@ -695,6 +757,7 @@ def constant_velocity_metrics(
             likely=torch.zeros_like(best),
             neighbor_current=neighbors[:, :, :2],
             neighbor_types=_neighbor_types(batch) if by_type else None,
+            ego_current=ego if by_behaviour else None,
         )
         _add(totals, metrics)
     return _pool(totals)
