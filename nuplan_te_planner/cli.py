@@ -54,6 +54,11 @@ def _thresholds(text: str):
         from nuplan_te_planner.model.checkpoint import SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS
 
         return SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS
+    return _floats(text)
+
+
+def _floats(text: str) -> Tuple[float, ...]:
+    """``"3,1,1"`` -> ``(3.0, 1.0, 1.0)``."""
     return tuple(float(v) for v in text.split(","))
 
 
@@ -401,6 +406,7 @@ def _train(args: argparse.Namespace) -> int:
             max_steps_per_epoch=args.max_steps_per_epoch,
             control_bound_weight=args.control_bound_weight,
             score_temperature_m=args.score_temperature,
+            level_loss_weights=_floats(args.level_weights) if args.level_weights else (),
             zero_init_plan_output=args.zero_init_plan_output,
             precision=args.precision,
             dropout=args.dropout,
@@ -857,6 +863,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="soft targets for the mode scores: softmax(-distance / M) over the modes' mean distances to the logged "
         "future, metres, so that the top score goes to a mode close in more futures (default 0: the best mode "
         "alone, GameFormer-Planner's)",
+    )
+    tr.add_argument(
+        "--level-weights",
+        default=None,
+        metavar="W0,W1,...",
+        help="a weight per game level (0 .. decoder levels) of its imitation loss, e.g. 3,1,1 to train level 0 "
+        "harder, the level whose predictions the TE gate carries for the agents it freezes (default: 1 each, "
+        "GameFormer-Planner's sum)",
     )
     tr.add_argument(
         "--control-bound-weight",

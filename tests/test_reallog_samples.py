@@ -271,11 +271,14 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
                  "120", "--quiet"]) == 0  # fmt: skip
     run = tmp_path / "run"
     args = ["train", "--train", str(synth), str(out / "test"), "--out", str(run), "--epochs", "1", "--batch-size",
-            "4", "--max-steps-per-epoch", "2", "--score-temperature", "2.5", "--quiet"]  # fmt: skip
+            "4", "--max-steps-per-epoch", "2", "--score-temperature", "2.5", "--level-weights", "3,1,1",
+            "--quiet"]  # fmt: skip
     assert main(args) == 0
     capsys.readouterr()
     with open(run / "run.json") as f:
-        assert json.load(f)["config"]["score_temperature_m"] == 2.5  # soft score targets, kept for --resume
+        config = json.load(f)["config"]
+    assert config["score_temperature_m"] == 2.5  # soft score targets, kept for --resume
+    assert config["level_loss_weights"] == [3.0, 1.0, 1.0]
     files = SampleFiles.from_directories([str(synth), str(out / "test")])
     assert len(files) == len(glob.glob(str(synth / "*.npz"))) + len(glob.glob(str(out / "test" / "*.npz")))
     assert read_sample(str(files.paths[0]))[EGO_VALID_KEY].shape == (80,)

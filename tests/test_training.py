@@ -200,6 +200,19 @@ def test_loss_sums_the_levels_and_the_plan():
     terms, best = gameformer_loss(outputs, plan, ego_future, neighbors)
     assert best.shape == (2, 11)
     assert terms.total.item() == pytest.approx(sum(t.item() for t in terms.per_level) + terms.planning.item(), 1e-5)
+    ones, _ = gameformer_loss(outputs, plan, ego_future, neighbors, level_weights=(1.0, 1.0, 1.0))
+    assert torch.equal(ones.per_level[0], terms.per_level[0]) and ones.total.item() == pytest.approx(terms.total.item())
+    weighted, _ = gameformer_loss(outputs, plan, ego_future, neighbors, level_weights=(3.0, 1.0, 0.0))
+    level = [t.item() for t in terms.per_level]
+    assert [t.item() for t in weighted.per_level] == level  # the terms stay unweighted
+    assert weighted.imitation.item() == pytest.approx(3 * level[0] + level[1], 1e-5)
+    assert weighted.total.item() == pytest.approx(3 * level[0] + level[1] + terms.planning.item(), 1e-5)
+    with pytest.raises(ValueError, match="one level weight per game level"):
+        gameformer_loss(outputs, plan, ego_future, neighbors, level_weights=(1.0, 1.0))
+    with pytest.raises(ValueError, match="one weight per game level"):
+        TrainConfig(level_loss_weights=(3.0, 1.0))
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        TrainConfig(level_loss_weights=(3.0, -1.0, 1.0))
 
 
 def test_control_bound_penalty_is_zero_inside_the_clamp_and_pulls_outside_values_back():

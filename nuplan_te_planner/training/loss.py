@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -222,9 +222,11 @@ def gameformer_loss(
     pool: CountPool = ONE_PROCESS,
     ego_future_valid: Optional[torch.Tensor] = None,
     score_temperature_m: float = 0.0,
+    level_weights: Optional[Sequence[float]] = None,
 ) -> Tuple[LossTerms, torch.Tensor]:
-    """Sum over game levels of :func:`imitation_loss` plus :func:`planning_loss`, plus ``control_bound_weight`` times
-    :func:`control_bound_loss` of ``outputs["plan_controls"]``. Computed in float32 whatever the outputs' dtype.
+    """Sum over game levels of :func:`imitation_loss` (weighted by ``level_weights``) plus :func:`planning_loss`,
+    plus ``control_bound_weight`` times :func:`control_bound_loss` of ``outputs["plan_controls"]``. Computed in
+    float32 whatever the outputs' dtype.
 
     :param outputs: the decoder outputs (``level_{k}_interactions`` / ``level_{k}_scores``, ``N = 1 + neighbours``;
         ``plan_controls`` when ``control_bound_weight`` > 0).
@@ -234,11 +236,15 @@ def gameformer_loss(
         are left out of the ego's imitation terms and the planning loss, whose final-state term takes the last
         logged step. None: every step logged (GameFormer-Planner's terms).
     :param score_temperature_m: the score targets' temperature (:func:`score_targets`; 0: the best mode alone).
+    :param level_weights: one weight per game level of its imitation terms (None: 1 each, GameFormer-Planner's sum);
+        ``per_level`` in the terms stays unweighted.
     :return: the loss terms and the last level's ``(B, N)`` best modes.
     """
     levels = sorted(int(k.split("_")[1]) for k in outputs if k.startswith("level_") and k.endswith("_interactions"))
     if not levels:
         raise ValueError("the outputs hold no level_{k}_interactions")
+    if level_weights is not None and len(level_weights) != len(levels):
+        raise ValueError(f"give one level weight per game level ({len(levels)}), got {len(level_weights)}")
     if control_bound_weight and "plan_controls" not in outputs:
         raise ValueError("control_bound_weight > 0 needs the model's raw plan_controls among the outputs")
     plan = plan.float()
@@ -268,7 +274,12 @@ def gameformer_loss(
         counts = pool.reduce(counts.detach())
     means = [p.mean(c) * pool.processes for p, c in zip(parts, counts)]
     per_level = tuple(means[2 * i] + means[2 * i + 1] for i in range(len(levels)))
-    imitation = torch.stack(per_level).sum()
+    if level_weights is None:
+        imitation = torch.stack(per_level).sum()
+    else:
+        imitation = (
+            torch.stack(per_level) * torch.tensor(level_weights, dtype=torch.float32, device=plan.device)
+        ).sum()
     planning = means[2 * len(levels)] + means[2 * len(levels) + 1]
     total = imitation + planning
     control_bound = plan.new_zeros(())

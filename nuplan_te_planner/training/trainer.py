@@ -102,6 +102,8 @@ class TrainConfig:
     # the score cross-entropy's target: softmax(-distance / this) over the modes, metres (loss.score_targets); 0: the
     # best mode alone, as the original
     score_temperature_m: float = 0.0
+    # one weight per game level (0 .. decoder_levels) of its imitation terms; (): 1 each, the original's sum
+    level_loss_weights: Tuple[float, ...] = ()
     zero_init_plan_output: bool = False  # fresh models: plan head's last layer zero, i.e. start at constant velocity
     max_steps_per_epoch: Optional[int] = None  # cap (smoke runs); None = the whole training set each epoch
     precision: str = "32"  # one of TRAINING_PRECISIONS
@@ -141,6 +143,14 @@ class TrainConfig:
         object.__setattr__(self, "mirrors", mirrors)
         if not math.isfinite(self.score_temperature_m) or self.score_temperature_m < 0:
             raise ValueError(f"score_temperature_m must be finite and >= 0, got {self.score_temperature_m}")
+        weights = tuple(float(w) for w in self.level_loss_weights)
+        if weights and len(weights) != self.decoder_levels + 1:
+            raise ValueError(
+                f"level_loss_weights needs one weight per game level ({self.decoder_levels + 1}), got {weights}"
+            )
+        if any(not math.isfinite(w) or w < 0 for w in weights):
+            raise ValueError(f"level_loss_weights must be finite and >= 0, got {weights}")
+        object.__setattr__(self, "level_loss_weights", weights)
 
 
 @dataclass
@@ -591,6 +601,7 @@ def _step(
     control_bound_weight: float,
     pool: CountPool = ONE_PROCESS,
     score_temperature_m: float = 0.0,
+    level_weights: Sequence[float] = (),
 ):
     outputs, plan = model({k: batch[k] for k in INPUT_NAMES})
     terms, best = gameformer_loss(
@@ -603,6 +614,7 @@ def _step(
         pool,
         batch.get(EGO_VALID_KEY),
         score_temperature_m,
+        tuple(level_weights) or None,
     )
     return terms, plan, outputs[f"level_{levels}_interactions"], best, outputs
 
@@ -647,11 +659,12 @@ def evaluate(
     score_temperature_m: float = 0.0,
     by_type: bool = False,
     by_behaviour: bool = False,
+    level_weights: Sequence[float] = (),
 ) -> Dict[str, float]:
-    """Loss, motion metrics and agent-decodes per scene of ``model`` (eval mode, no gradients, its gate as
-    configured) over ``samples`` (any dataset of sample dicts: :class:`SampleSet`, :class:`SampleFiles`); with
-    ``by_type`` the neighbours' metrics per agent type too (:data:`AGENT_TYPE_NAMES`), with ``by_behaviour`` the
-    plan's per logged ego behaviour (:data:`EGO_BEHAVIOURS`)."""
+    """Loss (``level_weights``: :func:`~.loss.gameformer_loss`'s), motion metrics and agent-decodes per scene of
+    ``model`` (eval mode, no gradients, its gate as configured) over ``samples`` (any dataset of sample dicts:
+    :class:`SampleSet`, :class:`SampleFiles`); with ``by_type`` the neighbours' metrics per agent type too
+    (:data:`AGENT_TYPE_NAMES`), with ``by_behaviour`` the plan's per logged ego behaviour (:data:`EGO_BEHAVIOURS`)."""
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -666,6 +679,7 @@ def evaluate(
                 mask_unobserved,
                 control_bound_weight,
                 score_temperature_m=score_temperature_m,
+                level_weights=level_weights,
             )
             likely = outputs[f"level_{model.decoder.levels}_scores"].argmax(-1)
             metrics = _batch_metrics(batch, plan, last, best, outputs, likely, by_type, by_behaviour)
@@ -1138,6 +1152,7 @@ class Trainer:
                 config.control_bound_weight,
                 self.pool,
                 config.score_temperature_m,
+                config.level_loss_weights,
             )
         if not torch.isfinite(terms.total) and self.dtype != torch.float16:  # fp16: the scaler skips such steps
             names = getattr(self.train_set, "names", None)
@@ -1219,6 +1234,7 @@ class Trainer:
             config.control_bound_weight,
             config.workers,
             config.score_temperature_m,
+            level_weights=config.level_loss_weights,
         )
 
     def record_curve(self) -> None:
