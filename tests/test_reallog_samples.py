@@ -200,27 +200,31 @@ def test_the_plan_metrics_per_logged_ego_behaviour_by_hand():
     from nuplan_te_planner.training.trainer import ego_behaviours
 
     t = torch.arange(1, 81, dtype=torch.float32) * 0.1
-    future = torch.zeros(4, 80, 3)
+    future = torch.zeros(6, 80, 3)
     future[0, :, 0] = 10.0 * t  # holds 10 m/s
     future[1, :, 0] = 10.0 * t + 0.5 * t**2  # 10 m/s + 1 m/s^2: a mean 12 m/s over the logged 4 s
     future[2, :, 1] = 6.0 * t  # 6 m/s sideways in the ego frame (a path's length, not its x), from 8 m/s
     future[3, :, 0] = 10.0 * t  # logged for 0 steps
-    valid = torch.ones(4, 80, dtype=torch.bool)
+    future[4, :, 0] = 0.3 * t  # creeps at 0.3 m/s from 0.2 m/s: stands
+    future[5, :, 0] = 0.45 * t**2 / 2  # pulls away at 0.45 m/s^2 from rest: a mean 1.8 m/s, speeding up
+    valid = torch.ones(6, 80, dtype=torch.bool)
     valid[3] = False
     valid[1, 40:] = False
-    current = torch.zeros(4, 5)
-    current[:, 3] = torch.tensor([10.0, 10.0, 8.0, 10.0])
+    current = torch.zeros(6, 5)
+    current[:, 3] = torch.tensor([10.0, 10.0, 8.0, 10.0, 0.2, 0.0])
     groups = ego_behaviours(current, future, valid)
-    assert groups["steady"].tolist() == [True, False, False, False]
-    assert groups["speeding_up"].tolist() == [False, True, False, False]
-    assert groups["slowing"].tolist() == [False, False, True, False]
+    assert groups["steady"].tolist() == [True, False, False, False, False, False]
+    assert groups["speeding_up"].tolist() == [False, True, False, False, False, True]
+    assert groups["slowing"].tolist() == [False, False, True, False, False, False]
+    assert groups["standing"].tolist() == [False, False, False, False, True, False]
     plan = future.clone()
-    plan[:, :, 1] += torch.tensor([1.0, 2.0, 3.0, 4.0])[:, None]  # 1 / 2 / 3 m off the logged path
-    modes, best = torch.zeros(4, 1, 6, 80, 4), torch.zeros(4, 1, dtype=torch.long)
-    neighbors = torch.zeros(4, 0, 80, 3)
+    plan[:, :, 1] += torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])[:, None]  # 1 / 2 / 3 ... m off the logged path
+    modes, best = torch.zeros(6, 1, 6, 80, 4), torch.zeros(6, 1, dtype=torch.long)
+    neighbors = torch.zeros(6, 0, 80, 3)
     m = motion_metrics(plan, modes, best, future, neighbors, ego_future_valid=valid, ego_current=current)
-    assert m["planner_n"] == 3 and m["planner_steady_n"] == 1 and m["planner_slowing_n"] == 1
-    assert m["planner_steady_ade"] == pytest.approx(1.0) and m["planner_speeding_up_ade"] == pytest.approx(2.0)
+    assert m["planner_n"] == 5 and m["planner_steady_n"] == 1 and m["planner_slowing_n"] == 1
+    assert m["planner_standing_ade"] == pytest.approx(5.0) and m["planner_speeding_up_n"] == 2
+    assert m["planner_steady_ade"] == pytest.approx(1.0) and m["planner_speeding_up_ade"] == pytest.approx(2.0 + 6.0)
     assert m["planner_slowing_fde"] == pytest.approx(3.0)
     assert "planner_steady_ade" not in motion_metrics(plan, modes, best, future, neighbors, ego_future_valid=valid)
 
@@ -254,7 +258,7 @@ def test_evaluate_prints_a_table_per_source_and_trains_on_a_mix(tmp_path, capsys
     ]
     frames = {}
     for source, behaviour, count in behaviours[1:]:
-        assert behaviour.strip() in ("speeding up", "steady", "slowing")
+        assert behaviour.strip() in ("speeding up", "steady", "standing", "slowing")
         frames[source.strip()] = frames.get(source.strip(), 0) + int(count)
     assert frames["all"] == frames["ngsim"] + frames.get("nuscenes", 0) == int(rows["all"].split("|")[2])
     assert main(["evaluate", "--samples", str(out / "test"), "--thresholds", "reallogs"]) == 0

@@ -53,7 +53,7 @@ from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.features.layout import AGENT_TYPE_COLUMNS, AGENT_TYPE_NAMES
 from nuplan_te_planner.model import GameFormer, load_gameformer
 from nuplan_te_planner.model.checkpoint import MOTION_PRIOR_KEYS, architecture_of, read_state_dict
-from nuplan_te_planner.model.modules import MOTION_PRIORS, kinematic_fan_anchor
+from nuplan_te_planner.model.modules import FUTURE_DT_S, MOTION_PRIORS, kinematic_fan_anchor
 from nuplan_te_planner.model.precision import TRAINING_PRECISIONS, autocast, training_autocast_dtype
 from nuplan_te_planner.training.distributed import Processes
 from nuplan_te_planner.training.loss import (
@@ -411,21 +411,21 @@ class EpochBatches(torch.utils.data.Sampler):
 MOVING_THRESHOLD_M = 2.0
 
 #: What the logged ego does over its future (:func:`ego_behaviours`), for the plan head's metrics per behaviour.
-EGO_BEHAVIOURS = ("speeding_up", "steady", "slowing")
+EGO_BEHAVIOURS = ("speeding_up", "steady", "standing", "slowing")
 #: The ego speeds up (slows) when its mean speed over the logged future exceeds (falls below) its current speed by
-#: more than this [m/s]; else it is steady.
+#: more than this [m/s]; else it is steady, or standing where both speeds are below :data:`EGO_STANDING_SPEED_MPS`.
 EGO_SPEED_CHANGE_MPS = 1.0
-#: The time between two future steps [s].
-FUTURE_STEP_S = 0.1
+#: An ego stands when its current speed and its mean speed over the logged future are both below this [m/s].
+EGO_STANDING_SPEED_MPS = 0.5
 
 
 def ego_behaviours(
     ego_current: torch.Tensor, ego_future: torch.Tensor, ego_future_valid: torch.Tensor
 ) -> Dict[str, torch.Tensor]:
-    """Per frame, what the logged ego does (:data:`EGO_BEHAVIOURS`, masks ``(B,)``): its mean speed over the logged
-    future, the length of the logged path from its current position (the ego frame's origin) over the logged time,
-    against its current speed ``|v|`` of ``ego_current (B, >=5)`` (x, y, heading, vx, vy; m/s). A frame without a
-    logged step is in none.
+    """Per frame, what the logged ego does (:data:`EGO_BEHAVIOURS`, disjoint masks ``(B,)``): its mean speed over
+    the logged future, the length of the logged path from its current position (the ego frame's origin) over the
+    logged time, against its current speed ``|v|`` of ``ego_current (B, >=5)`` (x, y, heading, vx, vy; m/s). A frame
+    without a logged step is in none.
 
     :param ego_future: ``(B, T, >=2)`` logged positions (ego frame, m), ``ego_future_valid`` ``(B, T)`` bool.
     """
@@ -433,13 +433,16 @@ def ego_behaviours(
     path = torch.cat([torch.zeros_like(xy[:, :1]), xy], dim=1)
     steps = torch.linalg.norm(path[:, 1:] - path[:, :-1], dim=-1) * ego_future_valid
     logged = ego_future_valid.sum(-1)
-    mean_speed = steps.sum(-1) / (logged * FUTURE_STEP_S).clamp(min=FUTURE_STEP_S)
-    change = mean_speed - torch.linalg.norm(ego_current[:, 3:5].float(), dim=-1)
+    mean_speed = steps.sum(-1) / (logged * FUTURE_DT_S).clamp(min=FUTURE_DT_S)
+    current_speed = torch.linalg.norm(ego_current[:, 3:5].float(), dim=-1)
+    change = mean_speed - current_speed
     any_logged = logged > 0
+    standing = any_logged & (current_speed < EGO_STANDING_SPEED_MPS) & (mean_speed < EGO_STANDING_SPEED_MPS)
     return {
-        "speeding_up": any_logged & (change > EGO_SPEED_CHANGE_MPS),
-        "steady": any_logged & (change.abs() <= EGO_SPEED_CHANGE_MPS),
-        "slowing": any_logged & (change < -EGO_SPEED_CHANGE_MPS),
+        "speeding_up": any_logged & ~standing & (change > EGO_SPEED_CHANGE_MPS),
+        "steady": any_logged & ~standing & (change.abs() <= EGO_SPEED_CHANGE_MPS),
+        "standing": standing,
+        "slowing": any_logged & ~standing & (change < -EGO_SPEED_CHANGE_MPS),
     }
 
 
