@@ -168,8 +168,8 @@ BEHAVIOUR_COLUMNS = (("planner_{group}_ade", "plan ADE"), ("planner_{group}_fde"
 
 
 def format_behaviour_rows(rows: Sequence[dict]) -> str:
-    """A Markdown table of the plan head per source and logged ego behaviour (speeding up / steady / slowing over
-    the logged future, :func:`~.trainer.ego_behaviours`; behaviours with no frame left out): frames, the plan's ADE
-    and FDE against a constant-velocity ego's and the ratio. A plan that anticipates speed changes but drifts where
-    the driver holds their speed shows here, not in the pooled table."""
+    """A Markdown table of the plan head per source and logged ego behaviour (speeding up / steady / standing /
+    slowing over the logged future, :func:`~.trainer.ego_behaviours`; behaviours with no frame left out): frames,
+    the plan's ADE and FDE against a constant-velocity ego's and the ratio. A plan that anticipates speed changes but
+    drifts where the driver holds their speed, or creeps where they stand, shows here, not in the pooled table."""
     return _group_table(rows, "logged ego", "frames", EGO_BEHAVIOURS, "planner_{group}_frames", BEHAVIOUR_COLUMNS)
