@@ -398,6 +398,7 @@ def _train(args: argparse.Namespace) -> int:
             warmup_steps=args.warmup_steps,
             head_lr_scale=args.head_lr_scale,
             score_lr_scale=args.score_lr_scale,
+            plan_lr_scale=args.plan_lr_scale,
             bucket_batches=args.bucket_batches,
             seed=args.seed,
             device=args.device,
@@ -810,6 +811,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="learning-rate factor of the mode-score heads (default 1; a checkpoint fine-tuned with another "
         "--motion-prior must learn anew which mode is likely)",
+    )
+    tr.add_argument(
+        "--plan-lr-scale",
+        type=float,
+        default=1.0,
+        help="learning-rate factor of the planner head (route encoder and fusion, plan decoder; default 1)",
     )
     tr.add_argument(
         "--repeat",

@@ -559,6 +559,9 @@ def test_parameter_groups_give_the_heads_and_the_score_heads_their_own_rates():
     assert all(".score." in names[i] for i in by_scale[10.0])
     assert not any(".score." in names[i] or ".gaussian.3." in names[i] for i in by_scale[1.0])
     assert sum(len(ids) for ids in by_scale.values()) == len(names)  # every parameter once
+    planned = {g["lr_scale"]: {id(p) for p in g["params"]} for g in parameter_groups(model, 1.0, 1.0, 10.0)}
+    assert sorted(planned) == [1.0, 10.0]
+    assert {names[i] for i in planned[10.0]} == {n for n in names.values() if n.startswith("planner.")}
 
 
 def _mirrored(array: np.ndarray, columns) -> np.ndarray:

@@ -92,6 +92,7 @@ class TrainConfig:
     warmup_steps: int = 0  # linear learning-rate warm-up over the first optimizer steps (0: none, as the original)
     head_lr_scale: float = 1.0  # learning-rate factor of the Gaussian heads' output layers (1: as the original)
     score_lr_scale: float = 1.0  # learning-rate factor of the mode-score heads (1: as the original)
+    plan_lr_scale: float = 1.0  # learning-rate factor of the planner head (``planner.*``; 1: as the original)
     seed: int = 3407
     device: str = "cpu"
     encoder_layers: int = 3
@@ -275,21 +276,30 @@ def _generator(*key: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
 
 
-def parameter_groups(model: nn.Module, head_lr_scale: float, score_lr_scale: float = 1.0) -> List[Dict[str, Any]]:
+def parameter_groups(
+    model: nn.Module, head_lr_scale: float, score_lr_scale: float = 1.0, plan_lr_scale: float = 1.0
+) -> List[Dict[str, Any]]:
     """AdamW's parameter groups: the output layers of the Gaussian heads (``*.gaussian.3``, which map a 256-d
     content to 80 positions of up to ~100 m) with ``lr_scale = head_lr_scale``, the mode-score heads (``*.score.*``)
-    with ``score_lr_scale``, everything else with 1.
+    with ``score_lr_scale``, the planner head (``planner.*``: route encoder and fusion, plan decoder) with
+    ``plan_lr_scale``, everything else with 1.
 
     Adam moves each weight by about the learning rate per step, so an output layer whose outputs must grow from
     PyTorch's initial O(0.1) to tens of metres needs many steps at GameFormer-Planner's rate; a larger rate for
     those layers alone lets them scale up sooner without speeding up the rest. Likewise the score heads, which must
-    learn anew which mode is likely when a checkpoint changes its motion prior, while the plan head keeps its rate.
+    learn anew which mode is likely when a checkpoint changes its motion prior, and the planner head, which a
+    fine-tune on another world's egos may have to move further than the shared encoder.
     """
-    if head_lr_scale == 1.0 and score_lr_scale == 1.0:  # one group, as GameFormer-Planner's optimizer
+    if head_lr_scale == 1.0 and score_lr_scale == 1.0 and plan_lr_scale == 1.0:  # one group, as the original's
         return [{"params": list(model.parameters()), "lr_scale": 1.0}]
     groups: Dict[float, List[nn.Parameter]] = {}
     for name, parameter in model.named_parameters():
-        scale = head_lr_scale if ".gaussian.3." in name else score_lr_scale if ".score." in name else 1.0
+        if name.startswith("planner."):
+            scale = plan_lr_scale
+        elif ".gaussian.3." in name:
+            scale = head_lr_scale
+        else:
+            scale = score_lr_scale if ".score." in name else 1.0
         groups.setdefault(float(scale), []).append(parameter)
     rest = groups.pop(1.0, [])
     return [{"params": rest, "lr_scale": 1.0}] + [
@@ -934,7 +944,7 @@ class Trainer:
         model.train()
         self.raw_model = model
         self.optimizer = torch.optim.AdamW(
-            parameter_groups(model, config.head_lr_scale, config.score_lr_scale),
+            parameter_groups(model, config.head_lr_scale, config.score_lr_scale, config.plan_lr_scale),
             lr=config.learning_rate,
             weight_decay=config.weight_decay,
         )
