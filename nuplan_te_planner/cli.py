@@ -527,7 +527,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         evaluation_rows,
         format_behaviour_rows,
         format_rows,
+        format_scenario_type_rows,
         format_type_rows,
+        scenario_type_rows,
     )
 
     path = resolve_checkpoint(args.checkpoint)
@@ -547,6 +549,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         "speed, +-1 m/s):\n"
     )
     print(format_behaviour_rows(rows))
+    if args.by_scenario_type:
+        print("\nThe plan head and the neighbours per Synth14 scenario type (gate as above):\n")
+        print(format_scenario_type_rows(scenario_type_rows(model, samples, thresholds)))
     return 0
 
 
@@ -773,6 +778,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--checkpoint", default=None, help=CHECKPOINT_HELP)
     ev.add_argument("--samples", nargs="+", required=True, metavar="DIR", help="sample directories")
     ev.add_argument("--thresholds", default=None, help="the TE gate's thresholds, e.g. 30,28 (default: gate off)")
+    ev.add_argument(
+        "--by-scenario-type",
+        action="store_true",
+        help="one more table: the plan head and the neighbours per Synth14 scenario type (one more pass over those "
+        "frames)",
+    )
     ev.set_defaults(func=_evaluate)
     tr = sub.add_parser("train", help="train GameFormer by imitation (GameFormer-Planner's recipe by default)")
     tr.add_argument(

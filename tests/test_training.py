@@ -650,3 +650,27 @@ def test_a_mirrored_sample_is_the_sample_of_the_mirrored_scene():
     assert all(torch.equal(twice[k], batch[k]) for k in batch)  # an involution, bit for bit
     with pytest.raises(KeyError, match="no mirroring rule"):
         mirror_samples({**batch, "speed_limits": batch["ego_agent_past"]}, torch.tensor([True]))
+
+
+def test_evaluate_tables_the_plan_per_synth14_scenario_type(tmp_path, capsys):
+    from nuplan_te_planner.training.evaluation import scenario_type_rows
+    from nuplan_te_planner.training.samples import SampleFiles
+
+    scenario = generate("changing_lane", 1000)
+    write_samples(synth14_samples(scenario, [20, 60]), str(tmp_path))
+    write_samples(synth14_samples(generate("stopping_with_lead", 1000), [20, 50, 80]), str(tmp_path))
+    torch.manual_seed(0)
+    model = GameFormer().eval()
+    samples = SampleFiles.from_directories([str(tmp_path)], neighbors=model.neighbors)
+    rows = scenario_type_rows(model, samples)
+    assert [(row["source"], row["frames"]) for row in rows] == [("changing_lane", 2), ("stopping_with_lead", 3)]
+    alone = SampleFiles(sorted(str(p) for p in tmp_path.glob("changing_lane_*.npz")), model.neighbors)
+    assert rows[0]["model"]["planner_ade"] == pytest.approx(evaluate(model, alone)["planner_ade"])
+    assert rows[0]["model"]["planner_ade"] != pytest.approx(rows[1]["model"]["planner_ade"])
+    checkpoint = tmp_path / "random.pth"
+    torch.save(model.state_dict(), checkpoint)
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--samples", str(tmp_path), "--by-scenario-type"]) == 0
+    table = capsys.readouterr().out.split("per Synth14 scenario type")[1]
+    lines = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert [line.split("|")[1:3] for line in lines] == [[" changing_lane ", " 2 "], [" stopping_with_lead ", " 3 "]]
+    assert f"{rows[1]['model']['planner_ade']:.3f} (" in lines[1]

@@ -84,6 +84,57 @@ def evaluation_rows(
     ]
 
 
+def scenario_type_rows(
+    model: GameFormer, samples: SampleFiles, thresholds: Optional[Sequence[float]] = None, batch_size: int = 32
+) -> List[dict]:
+    """Per Synth14 scenario type of ``samples`` (files named after one, :func:`~.samples.scenario_type_of`; the
+    others left out), sorted by type: ``{"source": type, "frames", "model": metrics, "cv": metrics}``. A fine-tune
+    that forgets one family's behaviour (a lane change, a pull-away) shows here, not in the pooled Synth14 row."""
+    model.set_thresholds(thresholds)
+    groups: Dict[str, List[str]] = {}
+    for path in map(str, samples.paths):
+        kind = scenario_type_of(path)
+        if kind is not None:
+            groups.setdefault(kind, []).append(path)
+    rows = []
+    for kind in sorted(groups):
+        group = SampleFiles(groups[kind], samples.neighbors)
+        rows.append(
+            {
+                "source": kind,
+                "frames": len(group),
+                "model": evaluate(model, group, batch_size),
+                "cv": constant_velocity_metrics(group),
+            }
+        )
+    return rows
+
+
+#: (metric key, column title) of :func:`format_scenario_type_rows`.
+SCENARIO_TYPE_COLUMNS = (
+    ("planner_ade", "plan ADE"),
+    ("planner_fde", "plan FDE"),
+    ("planner_across_ade", "plan across-path"),
+    ("predictor_ade", "best-of-6 ADE"),
+    ("predictor_likely_ade", "most likely ADE"),
+)
+
+
+def format_scenario_type_rows(rows: Sequence[dict]) -> str:
+    """A Markdown table of :func:`scenario_type_rows`: per Synth14 scenario type its frames and per column the
+    model's value against constant velocity's and the ratio."""
+    titles = " | ".join(f"{title} m (CV, ratio)" for _, title in SCENARIO_TYPE_COLUMNS)
+    lines = [
+        f"| scenario type | frames | {titles} |",
+        "| --- | ---: |" + " ---: |" * len(SCENARIO_TYPE_COLUMNS),
+    ]
+    nan = float("nan")
+    for row in rows:
+        cells = [_ratio_cell(row["model"].get(key, nan), row["cv"].get(key, nan)) for key, _ in SCENARIO_TYPE_COLUMNS]
+        lines.append(f"| {row['source']} | {row['frames']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def _ratio_cell(model: float, cv: float) -> str:
     """``model (cv, model / cv x)``."""
     return f"{model:.3f} ({cv:.3f}, {model / cv if cv else float('nan'):.2f}x)"
