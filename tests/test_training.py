@@ -663,7 +663,7 @@ def test_evaluate_tables_the_plan_per_synth14_scenario_type(tmp_path, capsys):
     model = GameFormer().eval()
     samples = SampleFiles.from_directories([str(tmp_path)], neighbors=model.neighbors)
     rows = scenario_type_rows(model, samples)
-    assert [(row["source"], row["frames"]) for row in rows] == [("changing_lane", 2), ("stopping_with_lead", 3)]
+    assert [(row["scenario_type"], row["frames"]) for row in rows] == [("changing_lane", 2), ("stopping_with_lead", 3)]
     alone = SampleFiles(sorted(str(p) for p in tmp_path.glob("changing_lane_*.npz")), model.neighbors)
     assert rows[0]["model"]["planner_ade"] == pytest.approx(evaluate(model, alone)["planner_ade"])
     assert rows[0]["model"]["planner_ade"] != pytest.approx(rows[1]["model"]["planner_ade"])

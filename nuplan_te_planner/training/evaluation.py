@@ -88,8 +88,9 @@ def scenario_type_rows(
     model: GameFormer, samples: SampleFiles, thresholds: Optional[Sequence[float]] = None, batch_size: int = 32
 ) -> List[dict]:
     """Per Synth14 scenario type of ``samples`` (files named after one, :func:`~.samples.scenario_type_of`; the
-    others left out), sorted by type: ``{"source": type, "frames", "model": metrics, "cv": metrics}``. A fine-tune
-    that forgets one family's behaviour (a lane change, a pull-away) shows here, not in the pooled Synth14 row."""
+    others left out), sorted by type: ``{"scenario_type": type, "frames", "model": metrics, "cv": metrics}``. A
+    fine-tune that forgets one family's behaviour (a lane change, a pull-away) shows here, not in the pooled Synth14
+    row."""
     model.set_thresholds(thresholds)
     groups: Dict[str, List[str]] = {}
     for path in map(str, samples.paths):
@@ -101,7 +102,7 @@ def scenario_type_rows(
         group = SampleFiles(groups[kind], samples.neighbors)
         rows.append(
             {
-                "source": kind,
+                "scenario_type": kind,
                 "frames": len(group),
                 "model": evaluate(model, group, batch_size),
                 "cv": constant_velocity_metrics(group),
@@ -131,7 +132,7 @@ def format_scenario_type_rows(rows: Sequence[dict]) -> str:
     nan = float("nan")
     for row in rows:
         cells = [_ratio_cell(row["model"].get(key, nan), row["cv"].get(key, nan)) for key, _ in SCENARIO_TYPE_COLUMNS]
-        lines.append(f"| {row['source']} | {row['frames']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {row['scenario_type']} | {row['frames']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
