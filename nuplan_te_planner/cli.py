@@ -871,7 +871,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=list(MOTION_PRIORS),
         help="what the decoders' means are offsets from: the agent's current position (none, GameFormer-Planner), "
         "its constant-velocity path, or one path per mode of a kinematic fan (kinematic_fan_by_type: with mode "
-        "scores from a prior per agent type); default: none, or the --init checkpoint's own",
+        "scores from a prior per agent type; kinematic_fan_by_type_ego_cv: that for the neighbours, the ego on its "
+        "constant-velocity path); default: none, or the --init checkpoint's own",
     )
     tr.add_argument(
         "--score-temperature",

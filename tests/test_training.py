@@ -674,3 +674,37 @@ def test_evaluate_tables_the_plan_per_synth14_scenario_type(tmp_path, capsys):
     lines = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
     assert [line.split("|")[1:3] for line in lines] == [[" changing_lane ", " 2 "], [" stopping_with_lead ", " 3 "]]
     assert f"{rows[1]['model']['planner_ade']:.3f} (" in lines[1]
+
+
+def test_the_ego_cv_prior_keeps_the_egos_modes_and_fans_the_neighbours(tiny_set):
+    from nuplan_te_planner.model.modules import kinematic_fan_anchor, trajectory_anchor, with_ego_on_constant_velocity
+    from nuplan_te_planner.training.samples import iterate_batches
+    from nuplan_te_planner.training.trainer import with_motion_prior
+
+    states = torch.tensor([[[0.0, 0.0, 0.0, 10.0, 0.0], [5.0, 3.0, 0.0, 4.0, 1.0]]])  # ego, one neighbour
+    fan = trajectory_anchor(states, "kinematic_fan_by_type_ego_cv")
+    prior = torch.ones(1, 2, 6)
+    anchor, score_prior = with_ego_on_constant_velocity(fan, prior, states)
+    times = torch.arange(1, 81) * 0.1
+    assert torch.allclose(anchor[0, 0], trajectory_anchor(states, "constant_velocity")[0, 0].expand(6, -1, -1))
+    assert torch.allclose(anchor[0, 1], kinematic_fan_anchor(states[0, 1], times))  # six different paths
+    assert score_prior[0, 0].tolist() == [0.0] * 6 and score_prior[0, 1].tolist() == [1.0] * 6
+    torch.manual_seed(0)
+    shipped_like = GameFormer(motion_prior="constant_velocity").eval()
+    converted = with_motion_prior(shipped_like, "kinematic_fan_by_type_ego_cv").eval()
+    assert converted.motion_prior == "kinematic_fan_by_type_ego_cv"
+    batch = next(iter(iterate_batches(tiny_set, 2)))
+    inputs = {k: batch[k] for k in INPUT_NAMES}
+    with torch.no_grad():
+        before, plan_before = shipped_like(inputs)
+        after, plan_after = converted(inputs)
+    # the ego's modes and scores (agent 0) and its plan at level 0 are the checkpoint's; the neighbours' are not
+    assert torch.allclose(after["level_0_interactions"][:, 0], before["level_0_interactions"][:, 0], atol=1e-5)
+    assert torch.allclose(after["level_0_scores"][:, 0], before["level_0_scores"][:, 0], atol=1e-5)
+    assert not torch.allclose(after["level_0_interactions"][:, 1], before["level_0_interactions"][:, 1], atol=1e-2)
+    path = with_motion_prior(GameFormer(motion_prior="kinematic_fan_by_type").eval(), "kinematic_fan_by_type_ego_cv")
+    with torch.no_grad():
+        zeroed = path(inputs)[0]["level_0_interactions"]
+    current = batch["ego_agent_past"][:, -1]
+    cv_end = current[:, :2] + current[:, 3:5] * 8.0
+    assert torch.allclose(zeroed[:, 0, :, -1, :2], cv_end[:, None].expand(-1, 6, -1), atol=1e-4)  # zeroed: ego on CV

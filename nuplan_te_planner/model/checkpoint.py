@@ -143,11 +143,14 @@ CONSTANT_VELOCITY_PRIOR_KEY = "decoder.constant_velocity_prior"
 KINEMATIC_FAN_PRIOR_KEY = "decoder.kinematic_fan_prior"
 #: The buffer that marks a decoder trained with the kinematic-fan motion prior and mode scores per agent type.
 KINEMATIC_FAN_BY_TYPE_PRIOR_KEY = "decoder.kinematic_fan_by_type_prior"
+#: The buffer that marks a decoder with the neighbours on the per-type kinematic fan and the ego on constant velocity.
+KINEMATIC_FAN_BY_TYPE_EGO_CV_PRIOR_KEY = "decoder.kinematic_fan_by_type_ego_cv_prior"
 #: Each motion prior but ``"none"`` and the state-dict key of the buffer that marks it.
 MOTION_PRIOR_KEYS = {
     "constant_velocity": CONSTANT_VELOCITY_PRIOR_KEY,
     "kinematic_fan": KINEMATIC_FAN_PRIOR_KEY,
     "kinematic_fan_by_type": KINEMATIC_FAN_BY_TYPE_PRIOR_KEY,
+    "kinematic_fan_by_type_ego_cv": KINEMATIC_FAN_BY_TYPE_EGO_CV_PRIOR_KEY,
 }
 
 

@@ -49,6 +49,7 @@ from nuplan_te_planner.model.modules import (
     segment_padding,
     trajectory_anchor,
     transformer_encoder_layer,
+    with_ego_on_constant_velocity,
 )
 
 Tensors = Dict[str, torch.Tensor]
@@ -320,8 +321,9 @@ class Decoder(nn.Module):
     ``"kinematic_fan"`` makes mode m's means offsets from the m-th path of a fixed kinematic fan
     (:func:`~nuplan_te_planner.model.modules.kinematic_fan_anchor`; 6 modes) and its logits offsets from the
     fan's log-prior (:func:`~nuplan_te_planner.model.modules.kinematic_fan_score_prior`);
-    ``"kinematic_fan_by_type"`` the same paths with the log-prior of each agent's type. Such a decoder holds a
-    ``constant_velocity_prior``, ``kinematic_fan_prior`` or ``kinematic_fan_by_type_prior`` buffer, so that its
+    ``"kinematic_fan_by_type"`` the same paths with the log-prior of each agent's type;
+    ``"kinematic_fan_by_type_ego_cv"`` that for the neighbours and ``"constant_velocity"`` for the ego. Such a
+    decoder holds a ``<prior>_prior`` buffer (``constant_velocity_prior``, ``kinematic_fan_prior``, ...), so that its
     state dict says so (and
     GameFormer-Planner's code refuses it rather than misreading it).
     """
@@ -355,6 +357,8 @@ class Decoder(nn.Module):
         current_xy = current_states[..., :2]
         anchor_xy = trajectory_anchor(current_states, self.motion_prior)  # (B, N, 1 or M, 1 or T, 2)
         score_prior = mode_score_prior(current_states, self.motion_prior, encoder_outputs["actor_types"][:, :n])
+        if self.motion_prior == "kinematic_fan_by_type_ego_cv":
+            anchor_xy, score_prior = with_ego_on_constant_velocity(anchor_xy, score_prior, current_states)
         encoding, mask = encoder_outputs["encoding"], encoder_outputs["mask"]
         valid = ~mask[:, :n]
         valid[:, 0] = True  # the ego is always decoded: its plan is the product

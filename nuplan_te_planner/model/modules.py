@@ -26,10 +26,17 @@ MAP_SEGMENT_POINTS = 10
 #: What the decoders' Gaussian means are offsets from (:func:`trajectory_anchor`): ``"none"``, the agent's current
 #: position (GameFormer-Planner); ``"constant_velocity"``, the agent's constant-velocity path (every mode);
 #: ``"kinematic_fan"``, one kinematic path per mode (:func:`kinematic_fan_anchor`); ``"kinematic_fan_by_type"``, the
-#: same paths with mode scores from a prior per agent type (:data:`KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE`).
-MOTION_PRIORS = ("none", "constant_velocity", "kinematic_fan", "kinematic_fan_by_type")
-#: The priors whose means are offsets from the kinematic fan's paths (they differ in the mode scores' prior).
-KINEMATIC_FAN_PRIORS = ("kinematic_fan", "kinematic_fan_by_type")
+#: same paths with mode scores from a prior per agent type (:data:`KINEMATIC_FAN_MODE_LOG_PRIOR_BY_TYPE`);
+#: ``"kinematic_fan_by_type_ego_cv"``, the neighbours as ``"kinematic_fan_by_type"`` and the ego (agent 0) as
+#: ``"constant_velocity"`` (every mode from its constant-velocity path, no score offset): the ego's modes stay free
+#: offsets, so that a lane change, which no path of the fan is, can be one of them.
+MOTION_PRIORS = ("none", "constant_velocity", "kinematic_fan", "kinematic_fan_by_type", "kinematic_fan_by_type_ego_cv")
+#: The priors whose (neighbours') means are offsets from the kinematic fan's paths.
+KINEMATIC_FAN_PRIORS = ("kinematic_fan", "kinematic_fan_by_type", "kinematic_fan_by_type_ego_cv")
+#: The priors whose score offsets are per agent type (they need the agents' types).
+BY_TYPE_PRIORS = ("kinematic_fan_by_type", "kinematic_fan_by_type_ego_cv")
+#: The priors that anchor the ego (agent 0 of the decoder) on its constant-velocity path whatever the neighbours'.
+EGO_CONSTANT_VELOCITY_PRIORS = ("constant_velocity", "kinematic_fan_by_type_ego_cv")
 #: The modes of the ``"kinematic_fan"`` prior, one (longitudinal acceleration [m/s^2], yaw rate [rad/s]) pair per
 #: mode, from the current speed along the direction of travel (speed never below 0): constant velocity, gentle
 #: braking, gentle acceleration, a left and a right arc, hard braking. Chosen among six fans on training and
@@ -141,13 +148,14 @@ def mode_score_prior(
     current_states: torch.Tensor, motion_prior: str, agent_types: Optional[torch.Tensor] = None
 ) -> Optional[torch.Tensor]:
     """What the decoders' mode logits are offsets from: ``(..., 6)`` :func:`kinematic_fan_score_prior` for
-    ``"kinematic_fan"`` (pooled) and ``"kinematic_fan_by_type"`` (per type of ``agent_types`` ``(..., 3)``, which it
-    needs), None (no offset) for the other :data:`MOTION_PRIORS`."""
+    ``"kinematic_fan"`` (pooled) and :data:`BY_TYPE_PRIORS` (per type of ``agent_types`` ``(..., 3)``, which they
+    need), None (no offset) for the other :data:`MOTION_PRIORS`. Every agent alike: the ego's row of
+    ``"kinematic_fan_by_type_ego_cv"`` is the decoder's (:func:`with_ego_on_constant_velocity`)."""
     if motion_prior not in MOTION_PRIORS:
         raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, not {motion_prior!r}")
-    if motion_prior == "kinematic_fan_by_type":
+    if motion_prior in BY_TYPE_PRIORS:
         if agent_types is None:
-            raise ValueError("the kinematic_fan_by_type prior needs the agents' types")
+            raise ValueError(f"the {motion_prior} prior needs the agents' types")
         return kinematic_fan_score_prior(current_states, agent_types)
     return kinematic_fan_score_prior(current_states) if motion_prior == "kinematic_fan" else None
 
@@ -171,6 +179,20 @@ def trajectory_anchor(current_states: torch.Tensor, motion_prior: str) -> torch.
     if motion_prior in KINEMATIC_FAN_PRIORS:
         return kinematic_fan_anchor(current_states, times_s)
     return current_xy + current_states[..., None, None, 3:5] * times_s[:, None]
+
+
+def with_ego_on_constant_velocity(
+    anchor_xy: torch.Tensor, score_prior: Optional[torch.Tensor], current_states: torch.Tensor
+) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """The ``"kinematic_fan_by_type_ego_cv"`` prior's ego row: ``anchor_xy`` ``(B, N, M, T, 2)`` and ``score_prior``
+    ``(B, N, M)`` (the neighbours' fan, :func:`trajectory_anchor` / :func:`mode_score_prior`) with agent 0's
+    replaced by its constant-velocity path for every mode and a zero score offset, from ``current_states``
+    ``(B, N, >=5)`` (ego frame)."""
+    ego_path = trajectory_anchor(current_states[:, :1], "constant_velocity")  # (B, 1, 1, T, 2)
+    anchor_xy = torch.cat([ego_path.expand(-1, -1, anchor_xy.shape[2], -1, -1), anchor_xy[:, 1:]], dim=1)
+    if score_prior is not None:
+        score_prior = torch.cat([torch.zeros_like(score_prior[:, :1]), score_prior[:, 1:]], dim=1)
+    return anchor_xy, score_prior
 
 
 def multihead_attention(

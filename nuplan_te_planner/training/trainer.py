@@ -229,7 +229,11 @@ def zero_trajectory_means(model: GameFormer) -> None:
 def with_motion_prior(model: GameFormer, motion_prior: str) -> GameFormer:
     """``model`` with ``motion_prior``: itself when it has it already; otherwise a copy of its weights whose heads'
     means are zeroed (:func:`zero_trajectory_means`), so that every mode starts at its anchor of the new prior (the
-    constant-velocity path, or its path of the kinematic fan). Everything else keeps its weights.
+    constant-velocity path, or its path of the kinematic fan). Everything else keeps its weights. From
+    ``"constant_velocity"`` to ``"kinematic_fan_by_type_ego_cv"`` the means are kept: the ego's anchor does not
+    change, so its modes (and the planner head's input) start as the checkpoint's, and the neighbours' start at
+    their fan path plus the checkpoint's offsets (the heads are one MLP for every agent: zeroing them for the
+    neighbours would zero the ego's too).
 
     :raises ValueError: for the way back to ``"none"`` (a prior's heads mean nothing without one).
     """
@@ -248,7 +252,8 @@ def with_motion_prior(model: GameFormer, motion_prior: str) -> GameFormer:
     old_key = MOTION_PRIOR_KEYS.get(model.motion_prior)
     if unexpected != ([old_key] if old_key else []) or missing != [MOTION_PRIOR_KEYS[motion_prior]]:
         raise ValueError(f"cannot convert the checkpoint: missing {missing}, unexpected {unexpected}")
-    zero_trajectory_means(converted)
+    if not (model.motion_prior == "constant_velocity" and motion_prior == "kinematic_fan_by_type_ego_cv"):
+        zero_trajectory_means(converted)
     return converted
 
 
