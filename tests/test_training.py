@@ -702,6 +702,10 @@ def test_the_ego_cv_prior_keeps_the_egos_modes_and_fans_the_neighbours(tiny_set)
     assert torch.allclose(after["level_0_interactions"][:, 0], before["level_0_interactions"][:, 0], atol=1e-5)
     assert torch.allclose(after["level_0_scores"][:, 0], before["level_0_scores"][:, 0], atol=1e-5)
     assert not torch.allclose(after["level_0_interactions"][:, 1], before["level_0_interactions"][:, 1], atol=1e-2)
+    back = with_motion_prior(converted, "constant_velocity").eval()  # the ego's anchor again unchanged: kept
+    with torch.no_grad():
+        again = back(inputs)[0]
+    assert torch.allclose(again["level_0_interactions"][:, 0], before["level_0_interactions"][:, 0], atol=1e-5)
     path = with_motion_prior(GameFormer(motion_prior="kinematic_fan_by_type").eval(), "kinematic_fan_by_type_ego_cv")
     with torch.no_grad():
         zeroed = path(inputs)[0]["level_0_interactions"]

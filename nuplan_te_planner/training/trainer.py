@@ -53,7 +53,12 @@ from nuplan_te_planner.features import INPUT_NAMES
 from nuplan_te_planner.features.layout import AGENT_TYPE_COLUMNS, AGENT_TYPE_NAMES
 from nuplan_te_planner.model import GameFormer, load_gameformer
 from nuplan_te_planner.model.checkpoint import MOTION_PRIOR_KEYS, architecture_of, read_state_dict
-from nuplan_te_planner.model.modules import FUTURE_DT_S, MOTION_PRIORS, kinematic_fan_anchor
+from nuplan_te_planner.model.modules import (
+    EGO_CONSTANT_VELOCITY_PRIORS,
+    FUTURE_DT_S,
+    MOTION_PRIORS,
+    kinematic_fan_anchor,
+)
 from nuplan_te_planner.model.precision import TRAINING_PRECISIONS, autocast, training_autocast_dtype
 from nuplan_te_planner.training.distributed import Processes
 from nuplan_te_planner.training.loss import (
@@ -229,11 +234,11 @@ def zero_trajectory_means(model: GameFormer) -> None:
 def with_motion_prior(model: GameFormer, motion_prior: str) -> GameFormer:
     """``model`` with ``motion_prior``: itself when it has it already; otherwise a copy of its weights whose heads'
     means are zeroed (:func:`zero_trajectory_means`), so that every mode starts at its anchor of the new prior (the
-    constant-velocity path, or its path of the kinematic fan). Everything else keeps its weights. From
-    ``"constant_velocity"`` to ``"kinematic_fan_by_type_ego_cv"`` the means are kept: the ego's anchor does not
-    change, so its modes (and the planner head's input) start as the checkpoint's, and the neighbours' start at
-    their fan path plus the checkpoint's offsets (the heads are one MLP for every agent: zeroing them for the
-    neighbours would zero the ego's too).
+    constant-velocity path, or its path of the kinematic fan). Everything else keeps its weights. Between two
+    priors that both anchor the ego on its constant-velocity path (:data:`EGO_CONSTANT_VELOCITY_PRIORS`) the means
+    are kept: the ego's anchor does not change, so its modes (and the planner head's input) start as the
+    checkpoint's, and the neighbours' start at their new anchor plus the checkpoint's offsets (the heads are one MLP
+    for every agent: zeroing them for the neighbours would zero the ego's too).
 
     :raises ValueError: for the way back to ``"none"`` (a prior's heads mean nothing without one).
     """
@@ -252,7 +257,7 @@ def with_motion_prior(model: GameFormer, motion_prior: str) -> GameFormer:
     old_key = MOTION_PRIOR_KEYS.get(model.motion_prior)
     if unexpected != ([old_key] if old_key else []) or missing != [MOTION_PRIOR_KEYS[motion_prior]]:
         raise ValueError(f"cannot convert the checkpoint: missing {missing}, unexpected {unexpected}")
-    if not (model.motion_prior == "constant_velocity" and motion_prior == "kinematic_fan_by_type_ego_cv"):
+    if not (model.motion_prior in EGO_CONSTANT_VELOCITY_PRIORS and motion_prior in EGO_CONSTANT_VELOCITY_PRIORS):
         zero_trajectory_means(converted)
     return converted
 
