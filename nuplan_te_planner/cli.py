@@ -616,6 +616,12 @@ def _add_planner_options(parser: argparse.ArgumentParser) -> None:
         help="score a candidate's progress only until its centre leaves the route's lanes (nuPlan's rule)",
     )
     parser.add_argument(
+        "--lane-changes",
+        action="store_true",
+        default=unset,
+        help="centre-line proposals that change into a route lane beside the ego's (default: off, as PDM-Closed)",
+    )
+    parser.add_argument(
         "--precision",
         choices=INFERENCE_PRECISIONS,
         default=unset,

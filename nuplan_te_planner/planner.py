@@ -68,7 +68,7 @@ from nuplan_te_planner.scoring import (
     ProposalConfig,
     ScorerConfig,
     ScoringMapCache,
-    centerline_proposals,
+    centerline_proposal_rows,
     constant_velocity_forecasts,
     model_forecasts,
 )
@@ -81,6 +81,8 @@ from nuplan_te_planner.timing import timed
 logger = logging.getLogger(__name__)
 
 CANDIDATE_SOURCES = ("ego_modes", "planner_plan", "centerline")
+#: The report's source of the centre-line proposals that change lanes (``ProposalConfig.lane_changes``).
+LANE_CHANGE_SOURCE = "lane_change"
 DECISIONS = ("scored", "emergency_stop", "fallback_stop")
 #: How the shipped Synth14 checkpoint is run best (:class:`PlannerConfig` fields; the ``te_gameformer_synth14``
 #: preset, ``te-planner simulate / render --preset synth14``, ``make demo``; measured in checkpoints/MODEL_CARD.md):
@@ -473,10 +475,11 @@ class TEPlanner:
             sources.append("planner_plan")
             prior.append(np.ones(1))
         if "centerline" in cfg.candidate_sources:
-            proposals = centerline_proposals(scene, scoring_map, forecasts, steps, cfg.dt_s, cfg.proposals, cfg.vehicle)
-            if proposals is not None:
+            rows = centerline_proposal_rows(scene, scoring_map, forecasts, steps, cfg.dt_s, cfg.proposals, cfg.vehicle)
+            if rows is not None:
+                proposals, lane_change = rows
                 candidates.append(proposals)
-                sources += ["centerline"] * len(proposals)
+                sources += np.where(lane_change, LANE_CHANGE_SOURCE, "centerline").tolist()
                 prior.append(np.zeros(len(proposals)))
         return candidates, sources, prior, plan_pose
 
@@ -550,9 +553,10 @@ class TEPlanner:
             )
         total = np.where(finite, np.nan_to_num(scores.total, nan=0.0), -1.0)
         report.scores = scores
-        # the best total, ties (to SCORE_TIE_TOLERANCE: rounding noise, e.g. of UTM-scale coordinates) broken by the
-        # model's prior, then by candidate order
-        tied = total >= total.max() - SCORE_TIE_TOLERANCE
+        # the best total (a lane change's less its cost), ties (to SCORE_TIE_TOLERANCE: rounding noise, e.g. of
+        # UTM-scale coordinates) broken by the model's prior, then by candidate order
+        ranked = total - np.where(np.asarray(sources) == LANE_CHANGE_SOURCE, cfg.proposals.lane_change_cost, 0.0)
+        tied = ranked >= ranked.max() - SCORE_TIE_TOLERANCE
         best = int(np.lexsort((-report.candidate_prior, ~tied))[0])
         report.chosen = best
         collides_soon = scores.time_to_at_fault_collision_s[best] <= cfg.emergency_time_s

@@ -112,6 +112,8 @@ def test_the_cli_preset_is_its_yaml_and_options_beside_it_override_it(preset):
         assert spec.forecast_mode == yaml.forecast_mode and spec.hybrid_horizon_s == yaml.hybrid_horizon_s
         assert tuple(spec.candidate_sources) == tuple(yaml.candidate_sources)
         assert spec.progress_on_route_only is yaml.progress_on_route_only
+        assert spec.lane_changes is yaml.lane_changes
+        assert _planner_spec(parser.parse_args([*command, "--preset", preset, "--lane-changes"])).lane_changes
         given = parser.parse_args(
             [*command, "--preset", preset, "--thresholds", "none", "--forecast-mode", "weighted"]
         )

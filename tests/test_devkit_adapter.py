@@ -205,6 +205,9 @@ def test_planner_configs_instantiate_the_planner(preset, monkeypatch):
     assert planner.config.scorer.progress_on_route_only is False  # PDM-Closed's progress by default
     override = OmegaConf.merge(config[preset], {"progress_on_route_only": True})
     assert instantiate(override).config.scorer.progress_on_route_only is True
+    assert planner.config.proposals.lane_changes is False  # PDM-Closed's grid by default
+    override = OmegaConf.merge(config[preset], {"lane_changes": True})
+    assert instantiate(override).config.proposals.lane_changes is True
 
 
 def test_random_weights_are_reproducible_per_seed(light_scenario):

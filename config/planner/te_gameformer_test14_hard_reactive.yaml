@@ -22,6 +22,7 @@ te_gameformer_test14_hard_reactive:
   drivable_radius_m: 110.0            # drivable area and stop lines for the scorer
   repair_route: true                  # PDM-Closed's route repair at the first step (false: the route as given)
   progress_on_route_only: false       # true: a candidate's progress counts until it leaves the route's lanes (nuPlan's rule)
+  lane_changes: false                 # true: centre-line proposals that change into a route lane beside the ego's (PDM-Closed's grid stays within 1 m of its lane)
   float32_states: true                # states rounded to float32, as the leaderboard's protobuf carries them (same trajectory in-process and remote)
   step_process: auto                  # auto: the step in a process of its own under thread-pool workers (GIL); always | never
   seed: 0                             # torch seed of the random weights (checkpoint_path: random)

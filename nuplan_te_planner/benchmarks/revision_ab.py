@@ -90,7 +90,7 @@ def capture_calls(scenes: Sequence[object], options: Dict[str, object]) -> Tuple
 
     calls: Dict[str, List[tuple]] = {name: [] for name in FUNCTIONS}
     patched = [
-        (planner_module, "centerline_proposals", "proposals"),
+        (planner_module, "centerline_proposal_rows", "proposals"),  # the same arguments as centerline_proposals
         (planner_module, "simulate_tracking", "rollouts"),
         (forecasts_module, "without_reversing", "reversing"),
     ]
@@ -151,8 +151,12 @@ def main(argv=None) -> None:
     parser.add_argument("--rounds", type=int, default=21)
     parser.add_argument("--types", nargs="+", default=None, help="Synth14 types (default: all 14)")
     parser.add_argument(
-        "--steps", nargs="+", type=int, default=None, help="log steps of each type (default 40 90), or with --data "
-        "steps after each scenario's start (default 10 40 70)"
+        "--steps",
+        nargs="+",
+        type=int,
+        default=None,
+        help="log steps of each type (default 40 90), or with --data "
+        "steps after each scenario's start (default 10 40 70)",
     )
     parser.add_argument(
         "--data", nargs="+", default=None, metavar="PATH", help="recorded logs (files or folders) instead of Synth14"

@@ -141,6 +141,9 @@ class TEGameFormerPlanner(AbstractPlanner):
     :param config: a complete :class:`PlannerConfig` (Python use); the keyword settings override its fields.
     :param progress_on_route_only: a candidate's progress counts until its centre leaves the route's lanes
         (:class:`~nuplan_te_planner.scoring.ScorerConfig`; default False, PDM-Closed's measure).
+    :param lane_changes: centre-line proposals that change into a route lane beside the ego's
+        (:attr:`ProposalConfig.lane_changes <nuplan_te_planner.scoring.ProposalConfig>`; default False: PDM-Closed's
+        grid, within 1 m of the route path).
     :param float32_states: return states rounded to float32 (:func:`to_ego_states`; default True), the precision in
         which the leaderboard's ``RemotePlanner`` receives them, so that a simulation drives the same trajectory
         in-process and through the submission server (about 1e-5 m at 100 m from the map's origin).
@@ -179,6 +182,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         planner_name: str = "te_gameformer",
         config: Optional[PlannerConfig] = None,
         progress_on_route_only: bool = False,
+        lane_changes: bool = False,
         float32_states: bool = True,
         step_process: str = "auto",
         crossing_hypotheses: bool = True,
@@ -191,6 +195,7 @@ class TEGameFormerPlanner(AbstractPlanner):
         self.config = replace(
             base,
             scorer=replace(base.scorer, progress_on_route_only=bool(progress_on_route_only)),
+            proposals=replace(base.proposals, lane_changes=bool(lane_changes)),
             thresholds=None if thresholds is None else tuple(float(t) for t in thresholds),
             freeze_ego=bool(freeze_ego),
             entropy_normalization=str(entropy_normalization),

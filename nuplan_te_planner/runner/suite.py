@@ -45,12 +45,14 @@ class PlannerSpec:
     device: str = "cpu"  # the model's torch device (each worker process opens its own CUDA context)
     precision: str = "32"  # the forward's arithmetic: 32, bf16, auto (PlannerConfig.precision)
     progress_on_route_only: bool = False  # ScorerConfig.progress_on_route_only
+    lane_changes: bool = False  # ProposalConfig.lane_changes
 
     def planner_config(self):
         """The TE planner's :class:`~nuplan_te_planner.planner.PlannerConfig` (validated on construction)."""
         from dataclasses import replace
 
         from nuplan_te_planner.planner import PLANNER_SCORER, PlannerConfig
+        from nuplan_te_planner.scoring.proposals import ProposalConfig
 
         sources = {} if self.candidate_sources is None else {"candidate_sources": tuple(self.candidate_sources)}
         return PlannerConfig(
@@ -60,6 +62,7 @@ class PlannerSpec:
             device=self.device,
             precision=self.precision,
             scorer=replace(PLANNER_SCORER, progress_on_route_only=self.progress_on_route_only),
+            proposals=ProposalConfig(lane_changes=self.lane_changes),
             **sources,
         )
 

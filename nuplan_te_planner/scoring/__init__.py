@@ -7,7 +7,7 @@ from nuplan_te_planner.scoring.forecasts import (
     model_forecasts,
     present_agents,
 )
-from nuplan_te_planner.scoring.proposals import ProposalConfig, centerline_proposals
+from nuplan_te_planner.scoring.proposals import ProposalConfig, centerline_proposal_rows, centerline_proposals
 from nuplan_te_planner.scoring.scene_map import MapConfig, MapGeometry, ReferencePath, ScoringMap, ScoringMapCache
 from nuplan_te_planner.scoring.scorer import (
     METRIC_GROUPS,
@@ -37,6 +37,7 @@ __all__ = [
     "ScoringMap",
     "ScoringMapCache",
     "MapGeometry",
+    "centerline_proposal_rows",
     "centerline_proposals",
     "constant_velocity_forecasts",
     "model_forecasts",

@@ -24,6 +24,9 @@ from nuplan_te_planner.scene import Scene
 from nuplan_te_planner.scoring.forecasts import AgentForecasts, headings_from_positions
 from nuplan_te_planner.scoring.scene_map import ReferencePath, ScoringMap
 
+#: The largest heading of the ego to the route path [rad] a lane change's blend starts from (its slope's tangent).
+MAX_LANE_CHANGE_SLOPE_RAD = 0.3
+
 
 @dataclass(frozen=True)
 class ProposalConfig:
@@ -44,6 +47,23 @@ class ProposalConfig:
     #: the lane and the tracker would steer it off the road).
     offset_settle_s: float = 3.0
     offset_settle_min_m: float = 10.0
+    #: Lane changes: one more row of the grid's speed fractions at the lateral offset of each route lane beside the
+    #: ego's (the nearest each side: same direction, its centre line ``lane_change_offset_range_m`` to the side,
+    #: :meth:`~nuplan_te_planner.scoring.scene_map.ScoringMap.lanes_beside_route_offsets_m`), blended in over the
+    #: distance covered in ``lane_change_settle_s`` at the current speed (at least ``lane_change_settle_min_m``),
+    #: behind the leaders of that lane's corridor. PDM-Closed has none: its grid stays within 1 m of the route
+    #: path, so an ego behind a slow vehicle follows it to the end of the scenario whatever the lane beside it
+    #: holds. The scorer decides, as for every proposal (a gap too short fails its collision and time-to-collision
+    #: checks). False: the grid alone (docs/design.md).
+    lane_changes: bool = False
+    lane_change_offset_range_m: Tuple[float, float] = (2.5, 5.0)
+    lane_change_max_heading_deg: float = 20.0
+    lane_change_settle_s: float = 4.0
+    lane_change_settle_min_m: float = 20.0
+    #: Subtracted from a lane change's total score when the planner picks its candidate (totals are in [0, 1]): a
+    #: lane change must gain about 6% of progress over the best candidate that stays (progress weighs 5 of 16), so
+    #: that the ego does not weave between lanes for centimetres of progress.
+    lane_change_cost: float = 0.02
     corridor_margin_m: float = 0.5
     #: One more proposal, on the route path itself (offset 0), that brakes to a standstill at this rate [m/s^2]
     #: (harder where a leader asks for it); None: PDM-Closed's grid alone. PDM-Closed's slowest proposal drives on
@@ -78,8 +98,23 @@ def centerline_proposals(
     vehicle: VehicleParameters = PACIFICA,
 ) -> Optional[np.ndarray]:
     """``(P, steps + 1, 3)`` rear-axle poses (global), index 0 = the ego now; None when there is no route path.
-    The offsets x speed fractions grid in that order, then the stopping proposal (when configured), then the
+    The offsets x speed fractions grid in that order, then the lane changes' rows (``lane_changes``: each lane
+    beside the ego's, left first, x the speed fractions), then the stopping proposal (when configured), then the
     yielding one (when an agent's forecast crosses the path ahead; so ``P`` varies from step to step)."""
+    rows = centerline_proposal_rows(scene, scoring_map, forecasts, steps, dt, config, vehicle)
+    return None if rows is None else rows[0]
+
+
+def centerline_proposal_rows(
+    scene: Scene,
+    scoring_map: ScoringMap,
+    forecasts: AgentForecasts,
+    steps: int,
+    dt: float,
+    config: ProposalConfig = ProposalConfig(),
+    vehicle: VehicleParameters = PACIFICA,
+) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """:func:`centerline_proposals` and ``(P,)`` bool, which of them change lanes; None without a route path."""
     path = scoring_map.route_path
     if path is None:
         return None
@@ -92,8 +127,16 @@ def centerline_proposals(
     )
     if not np.isfinite(limit) or limit <= 0:
         limit = config.default_speed_limit_mps
-    offsets = np.repeat(np.asarray(config.lateral_offsets_m, dtype=np.float64), len(config.speed_fractions))
-    targets = np.tile(np.asarray(config.speed_fractions, dtype=np.float64), len(config.lateral_offsets_m)) * limit
+    row_offsets = np.asarray(config.lateral_offsets_m, dtype=np.float64)
+    lane_change_offsets = np.zeros(0)
+    if config.lane_changes:
+        lane_change_offsets = scoring_map.lanes_beside_route_offsets_m(
+            ego[:2], config.lane_change_offset_range_m, np.deg2rad(config.lane_change_max_heading_deg)
+        )
+    row_offsets = np.concatenate([row_offsets, lane_change_offsets])
+    offsets = np.repeat(row_offsets, len(config.speed_fractions))
+    targets = np.tile(np.asarray(config.speed_fractions, dtype=np.float64), len(row_offsets)) * limit
+    lane_change = np.repeat(np.arange(len(row_offsets)) >= len(config.lateral_offsets_m), len(config.speed_fractions))
     stopping = np.zeros(len(offsets), dtype=bool)
     if config.stop_deceleration_mps2 is not None:
         offsets, targets = np.append(offsets, 0.0), np.append(targets, 0.0)
@@ -107,6 +150,7 @@ def centerline_proposals(
         offsets, targets = np.append(offsets, 0.0), np.append(targets, config.yield_speed_fraction * limit)
         stopping = np.append(stopping, False)
     p = len(offsets)
+    lane_change = np.concatenate([lane_change, np.zeros(p - len(lane_change), dtype=bool)])
 
     # Leaders: agents ahead inside each proposal's corridor, and red lights on the path.
     front = s0 + vehicle.front_length_m
@@ -142,16 +186,28 @@ def centerline_proposals(
     # with a smoothstep over the first ``settle_m`` of route-path arc. The IDM's speed is along the proposal itself:
     # an offset d from a path of curvature k is (1 - d k) times as long as the path (longer outside a turn), so the
     # route-path arc advances by the distance over that.
-    settle_m = max(config.offset_settle_s * speed0, config.offset_settle_min_m)
+    settle_m = np.where(
+        lane_change,
+        max(config.lane_change_settle_s * speed0, config.lane_change_settle_min_m),
+        max(config.offset_settle_s * speed0, config.offset_settle_min_m),
+    )
     # The time loop below calls numpy ~45 times per step on arrays of P values, where a Python float operand costs
     # as much as the arithmetic (numpy 1.23 adds a float to an array 2.4x slower than an array of the same shape):
     # its constants are arrays of the proposals' shape, with the same values, so the results are the same.
     zero, one, two, three, half = (np.full(p, value) for value in (0.0, 1.0, 2.0, 3.0, 0.5))
-    ego_arc, settle, blend_span = np.full(p, s0), np.full(p, settle_m), d0 - offsets
+    ego_arc, settle, blend_span = np.full(p, s0), settle_m, d0 - offsets
+    # A lane change starts at the ego's lateral slope to the path (a cubic Hermite blend: the smoothstep plus the
+    # slope's term), so that one begun at the last step goes on rather than restarting parallel to the path at every
+    # step (which would stretch it over the whole horizon); the grid keeps PDM-Closed's blend (slope 0).
+    _, path_heading0 = path.sample(np.array([s0]))
+    slope0 = np.tan(
+        clamp(wrap_angle(ego[2] - float(path_heading0[0])), -MAX_LANE_CHANGE_SLOPE_RAD, MAX_LANE_CHANGE_SLOPE_RAD)
+    )
+    slope_span = np.where(lane_change, slope0 * settle_m, 0.0)
 
     def lateral_at(arc_m: np.ndarray) -> np.ndarray:
         x = clamp((arc_m - ego_arc) / settle, zero, one)
-        return offsets + blend_span * (one - (three * x**2 - two * x**3))
+        return offsets + blend_span * (one - (three * x**2 - two * x**3)) + slope_span * (x * (one - x) ** 2)
 
     # Everything of the leaders that does not depend on the ego's state, for all steps at once: the nearest leader
     # of a proposal is the one with the smallest position (its gap is position - the proposal's front).
@@ -202,7 +258,7 @@ def centerline_proposals(
     xy = xy + lateral_at(s_hist.T).T[..., None] * normal
     xy[:, 0] = ego[:2]
     yaw = headings_from_positions(xy, np.full(p, ego[2]), min_step_m=0.02)
-    return np.concatenate([xy, yaw[..., None]], axis=-1)
+    return np.concatenate([xy, yaw[..., None]], axis=-1), lane_change
 
 
 def _curve_speed_cap(path: ReferencePath, s0: float, reach_m: float, config: ProposalConfig):

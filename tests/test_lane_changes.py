@@ -1,0 +1,113 @@
+"""Lane-change proposals (``ProposalConfig.lane_changes``) on Synth14's changing_lane map: two lanes of one
+direction, the ego in the right one behind a slow vehicle, the left lane with a gap."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from nuplan_te_planner.model.checkpoint import load_gameformer, resolve_checkpoint
+from nuplan_te_planner.planner import LANE_CHANGE_SOURCE, SHIPPED_CHECKPOINT_OPTIONS, PlannerConfig, TEPlanner
+from nuplan_te_planner.runner.metrics import evaluate
+from nuplan_te_planner.runner.planners import TEPlannerAdapter
+from nuplan_te_planner.runner.simulation import run
+from nuplan_te_planner.scenarios.families import generate
+from nuplan_te_planner.scene import AgentsHistory
+from nuplan_te_planner.scoring import ProposalConfig, ScoringMap, centerline_proposals, constant_velocity_forecasts
+
+DT = 0.1
+STEPS = 80
+LANE_WIDTH_M = 3.5  # Synth14's lanes
+RANGE = ProposalConfig().lane_change_offset_range_m
+MAX_HEADING = np.deg2rad(ProposalConfig().lane_change_max_heading_deg)
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return generate("changing_lane", 2)
+
+
+def test_the_lane_beside_the_egos_is_found_on_its_side(scenario):
+    scene = scenario.scene(scenario.start_step)
+    pose = scene.ego.current_pose
+    scoring_map = ScoringMap(scene)
+    # the ego starts in the right lane: the left one, 3.5 m to the left, and nothing to the right
+    assert scoring_map.lanes_beside_route_offsets_m(pose[:2], RANGE, MAX_HEADING) == pytest.approx([LANE_WIDTH_M])
+    # from the left lane (the same pose moved 3.5 m left), the right one is beside it
+    left = pose + np.array([-np.sin(pose[2]), np.cos(pose[2]), 0.0]) * LANE_WIDTH_M
+    moved = replace(scene.ego, pose=scene.ego.pose + (left - pose)[None])
+    beside = ScoringMap(replace(scene, ego=moved)).lanes_beside_route_offsets_m(left[:2], RANGE, MAX_HEADING)
+    assert beside == pytest.approx([-LANE_WIDTH_M])
+    # a range that excludes the lane's width finds none; nor do lanes that are not on the route
+    assert len(scoring_map.lanes_beside_route_offsets_m(pose[:2], (4.0, 5.0), MAX_HEADING)) == 0
+    lanes = replace(scene.map.lanes, on_route=np.zeros_like(scene.map.lanes.on_route))
+    off_route = ScoringMap(replace(scene, map=replace(scene.map, lanes=lanes)))
+    assert len(off_route.lanes_beside_route_offsets_m(pose[:2], RANGE, MAX_HEADING)) == 0
+
+
+def test_lane_change_proposals_end_in_the_lane_beside_and_leave_the_grid_as_it_was(scenario):
+    scene = scenario.scene(scenario.start_step)
+    scene = replace(scene, agents=AgentsHistory.empty(len(scene.ego.time_s)))  # an empty road
+    scoring_map = ScoringMap(scene)
+    forecasts = constant_velocity_forecasts(scene, STEPS, DT)
+    grid = centerline_proposals(scene, scoring_map, forecasts, STEPS, DT, ProposalConfig())
+    config = ProposalConfig(lane_changes=True)
+    with_changes = centerline_proposals(scene, scoring_map, forecasts, STEPS, DT, config)
+    rows = len(config.lateral_offsets_m) * len(config.speed_fractions)
+    extra = len(config.speed_fractions)
+    assert len(with_changes) == len(grid) + extra
+    np.testing.assert_array_equal(with_changes[:rows], grid[:rows])  # the grid unchanged ...
+    np.testing.assert_array_equal(with_changes[rows + extra :], grid[rows:])  # ... and the stop after it
+    _, lateral = scoring_map.route_path.project(with_changes[rows : rows + extra, -1, :2])
+    moved = np.linalg.norm(with_changes[rows : rows + extra, -1, :2] - with_changes[rows : rows + extra, 0, :2], axis=1)
+    settled = moved > max(config.lane_change_settle_s * scene.ego.velocity_body[-1, 0], config.lane_change_settle_min_m)
+    assert settled.any()
+    assert lateral[settled] == pytest.approx(LANE_WIDTH_M, abs=0.05)  # in the left lane's centre once settled
+    assert np.isfinite(with_changes).all()
+
+
+@pytest.mark.parametrize("lane_changes", [False, True])
+def test_with_lane_changes_the_centre_lines_alone_pass_the_slow_vehicle_in_closed_loop(scenario, lane_changes):
+    """The shipped preset's forecasts with the centre-line proposals as the only candidates: without lane changes
+    the ego follows the slow vehicle in its lane to the end; with them it passes it in the left lane, with no
+    collision, as the expert does (its rear axle past the lanes' boundary: the grid's offsets of the new lane, within
+    1 m of its centre, then decide by their progress)."""
+    options = {**SHIPPED_CHECKPOINT_OPTIONS, "candidate_sources": ("centerline",), "precision": "32"}
+    config = replace(PlannerConfig(**options), proposals=ProposalConfig(lane_changes=lane_changes))
+    history = run(scenario, TEPlannerAdapter.build(None, config), "closed_loop_nonreactive_agents")
+    result = evaluate(history)
+    end_xy = history.ego.pose[0, -1, :2]  # rear axle, global
+    scoring_map = ScoringMap(scenario.scene(scenario.start_step))
+    _, lateral = scoring_map.route_path.project(end_xy[None])
+    assert result.metrics["no_ego_at_fault_collisions"] == 1.0
+    if lane_changes:
+        assert LANE_WIDTH_M / 2 + 0.2 < lateral[0] < LANE_WIDTH_M + 1.1
+        assert result.metrics["ego_progress_along_expert_route"] > 0.95
+    else:
+        assert abs(lateral[0]) < 0.6
+        assert result.metrics["ego_progress_along_expert_route"] < 0.8
+
+
+def test_a_lane_change_is_picked_only_where_it_beats_staying_by_its_cost(scenario):
+    """Behind the slow vehicle a lane change scores 1 and staying 0.95 (progress): picked at its cost of 0.02, not
+    at a cost above the difference; on an empty road the two score within centimetres of progress and the ego
+    keeps its lane. The report names the lane change's rows."""
+    options = {**SHIPPED_CHECKPOINT_OPTIONS, "candidate_sources": ("centerline",), "precision": "32"}
+    model = load_gameformer(resolve_checkpoint(None))
+    scene = scenario.scene(scenario.start_step)
+    empty = replace(scene, agents=AgentsHistory.empty(len(scene.ego.time_s)))
+    for frame, cost, picked in (
+        (scene, 0.02, LANE_CHANGE_SOURCE),
+        (scene, 0.2, "centerline"),
+        (empty, 0.02, "centerline"),
+    ):
+        config = replace(PlannerConfig(**options), proposals=ProposalConfig(lane_changes=True, lane_change_cost=cost))
+        report = TEPlanner(model, config=config).plan(frame).report
+        sources = np.asarray(report.candidate_sources)
+        assert (sources == LANE_CHANGE_SOURCE).sum() == len(ProposalConfig().speed_fractions)
+        assert sources[report.chosen] == picked, (cost, report.scores.total)
+        best_change = report.scores.total[sources == LANE_CHANGE_SOURCE].max()
+        best_stay = report.scores.total[sources == "centerline"].max()
+        assert (best_change - best_stay > 0.02) == (frame is scene)
