@@ -34,17 +34,17 @@ def test_the_lane_beside_the_egos_is_found_on_its_side(scenario):
     pose = scene.ego.current_pose
     scoring_map = ScoringMap(scene)
     # the ego starts in the right lane: the left one, 3.5 m to the left, and nothing to the right
-    assert scoring_map.lanes_beside_route_offsets_m(RANGE, MAX_HEADING) == pytest.approx([LANE_WIDTH_M])
+    assert scoring_map.lanes_beside_route_offsets_m(pose[:2], RANGE, MAX_HEADING) == pytest.approx([LANE_WIDTH_M])
     # from the left lane (the same pose moved 3.5 m left), the right one is beside it
     left = pose + np.array([-np.sin(pose[2]), np.cos(pose[2]), 0.0]) * LANE_WIDTH_M
     moved = replace(scene.ego, pose=scene.ego.pose + (left - pose)[None])
-    beside = ScoringMap(replace(scene, ego=moved)).lanes_beside_route_offsets_m(RANGE, MAX_HEADING)
+    beside = ScoringMap(replace(scene, ego=moved)).lanes_beside_route_offsets_m(left[:2], RANGE, MAX_HEADING)
     assert beside == pytest.approx([-LANE_WIDTH_M])
     # a range that excludes the lane's width finds none; nor do lanes that are not on the route
-    assert len(scoring_map.lanes_beside_route_offsets_m((4.0, 5.0), MAX_HEADING)) == 0
+    assert len(scoring_map.lanes_beside_route_offsets_m(pose[:2], (4.0, 5.0), MAX_HEADING)) == 0
     lanes = replace(scene.map.lanes, on_route=np.zeros_like(scene.map.lanes.on_route))
     off_route = ScoringMap(replace(scene, map=replace(scene.map, lanes=lanes)))
-    assert len(off_route.lanes_beside_route_offsets_m(RANGE, MAX_HEADING)) == 0
+    assert len(off_route.lanes_beside_route_offsets_m(pose[:2], RANGE, MAX_HEADING)) == 0
 
 
 def test_lane_change_proposals_end_in_the_lane_beside_and_leave_the_grid_as_it_was(scenario):

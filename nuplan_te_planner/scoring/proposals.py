@@ -131,7 +131,7 @@ def centerline_proposal_rows(
     lane_change_offsets = np.zeros(0)
     if config.lane_changes:
         lane_change_offsets = scoring_map.lanes_beside_route_offsets_m(
-            config.lane_change_offset_range_m, np.deg2rad(config.lane_change_max_heading_deg)
+            ego[:2], config.lane_change_offset_range_m, np.deg2rad(config.lane_change_max_heading_deg)
         )
     row_offsets = np.concatenate([row_offsets, lane_change_offsets])
     offsets = np.repeat(row_offsets, len(config.speed_fractions))

@@ -375,8 +375,6 @@ class ScoringMap:
         self.speed_limit_mps = g.speed_limit_mps
         self._start_xy, self._start_heading = g.start_xy, g.start_heading
         self.warnings: List[str] = list(g.warnings)
-        self._ego_xy = np.asarray(scene.ego.current_pose[:2], dtype=np.float64)
-        self._ego_lane_distance_m = np.full(self.num_lanes, np.inf)  # rear axle to each centre line [m], below
         self.route_path = self._route_path(scene)
         if self.route_path is None:
             self.warnings.append("no route lane found near the ego: progress is measured along the ego's heading")
@@ -487,7 +485,6 @@ class ScoringMap:
         point = pose[None, :2]
         containing = self.lanes_containing(point)[0]
         distance_m = shapely.distance(self.centerline_lines, shapely.Point(pose[0], pose[1]))
-        self._ego_lane_distance_m = distance_m  # the lanes beside the route read it again
         near = distance_m <= self.config.start_lane_search_m
         candidates = np.flatnonzero(containing | near)
         if len(candidates) == 0:
@@ -497,21 +494,18 @@ class ScoringMap:
         candidates = candidates[aligned]
         if len(candidates) == 0:
             return None
-        offset = np.linalg.norm(self._nearest_on_lanes(point[0], candidates) - point, axis=1)
+        s = self.arc_length_on_lanes(np.repeat(point, len(candidates), 0), candidates)
+        nearest = shapely.get_coordinates(shapely.line_interpolate_point(self.centerline_lines[candidates], s))
+        offset = np.linalg.norm(nearest - point, axis=1)
         order = np.lexsort((offset, ~containing[candidates], ~self.lanes.on_route[candidates]))
         return int(candidates[order[0]])
 
-    def _nearest_on_lanes(self, point_xy: np.ndarray, lanes: np.ndarray) -> np.ndarray:
-        """``(L, 2)`` the closest point [m, global] of each lane's centre line to one point ``(2,)``."""
-        s = self.arc_length_on_lanes(np.repeat(np.asarray(point_xy, dtype=np.float64)[None], len(lanes), 0), lanes)
-        return shapely.get_coordinates(shapely.line_interpolate_point(self.centerline_lines[lanes], s))
-
     def lanes_beside_route_offsets_m(
-        self, offset_range_m: Tuple[float, float], max_heading_rad: float, abeam_m: float = 2.0
+        self, point_xy: np.ndarray, offset_range_m: Tuple[float, float], max_heading_rad: float, abeam_m: float = 2.0
     ) -> np.ndarray:
         """Signed lateral offsets [m, left positive] from the route path, at the ego, of the centre lines of the
         route lanes beside the path's own: lanes (not connectors) on the route, not on the path, whose closest
-        centre-line point to the ego's rear axle lies within ``abeam_m`` of the
+        centre-line point to the ego's rear axle ``point_xy`` (global) lies within ``abeam_m`` of the
         ego's arc along the path (beside it, not ahead or behind), ``offset_range_m`` (min, max) to the side, and
         heading within ``max_heading_rad`` of the path's there (the same direction). At most one each side, the
         nearest; ``(0,)`` to ``(2,)``, the left one first. Empty without a route path."""
@@ -519,13 +513,15 @@ class ScoringMap:
         if path is None or self.num_lanes == 0:
             return np.zeros(0)
         low, high = offset_range_m
-        point = self._ego_xy
-        near = self._ego_lane_distance_m <= high + abeam_m  # the path's start lane measured them from the ego
+        point = np.asarray(point_xy, dtype=np.float64).reshape(-1)[:2]
+        near = shapely.distance(self.centerline_lines, shapely.Point(point[0], point[1])) <= high + abeam_m
         candidates = np.flatnonzero(near & self.lanes.on_route & ~self.lanes.is_connector)
         candidates = candidates[~np.isin(candidates, path.lane_index)]
         if len(candidates) == 0:
             return np.zeros(0)
-        nearest = self._nearest_on_lanes(point, candidates)
+        points = np.repeat(point[None], len(candidates), 0)
+        s_lane = self.arc_length_on_lanes(points, candidates)
+        nearest = shapely.get_coordinates(shapely.line_interpolate_point(self.centerline_lines[candidates], s_lane))
         lane_heading = self.lane_heading_at(nearest, candidates)
         s_nearest, d = path.project(nearest)
         s_ego, _ = path.project(point[None])
