@@ -39,22 +39,38 @@ def test_planner_bench_times_every_stage_on_sparse_and_dense_scenes_and_the_trim
 
     planner_bench.main(
         ["--runs", "1", "--warmup", "0", "--synth14-runs", "1", "--types", "changing_lane", "--thread-runs", "0"]
-        + ["--precision-runs", "1"]
+        + ["--precision-runs", "1", "--lane-change-runs", "1"]
     )
     out = capsys.readouterr().out
-    stages, precision_table = out.split("bfloat16 autocast against float32")
+    stages, alternated = out.split("bfloat16 autocast against float32")
+    precision_table, lane_change_table = alternated.split("lane-change proposals (ProposalConfig.lane_changes)")
     precision_rows = [line.split() for line in precision_table.splitlines()[2:] if line.strip()]
-    precision_rows = [row for row in precision_rows if row[-6] in ("32", "bf16")]
+    precision_rows = [row for row in precision_rows if len(row) > 8 and row[-8] in ("32", "bf16")]
     assert len(precision_rows) == 8  # four scenes, float32 and bf16 each
     for row in precision_rows:
-        model_ms, step_ms, model_x, step_x, gap_m = map(float, row[-5:])
-        assert 0 < model_ms < step_ms and gap_m >= 0
-        if row[-6] == "32":
+        model_ms, step_ms, model_x, step_x, candidates, _, gap_m = map(float, row[-7:])
+        assert 0 < model_ms < step_ms and gap_m >= 0 and candidates >= 1
+        if row[-8] == "32":
             assert model_x == 1.0 and step_x == 1.0 and gap_m == 0.0
         else:
             # rounding moves the plan by centimetres (tests/test_precision.py, gate off); with the preset's gate a
             # TE near a threshold may freeze another agent set, hence a looser bound here
             assert 0 < gap_m < 5.0
+    # the preset's proposals (no lane changes) first, then with them: the same model, more candidates on the
+    # three-lane road of the traffic scenes
+    lane_rows = [line.split() for line in lane_change_table.splitlines() if line.strip()]
+    lane_rows = [row for row in lane_rows if len(row) > 8 and row[-8] in ("False", "True")]
+    assert [row[-8] for row in lane_rows] == ["False", "True"] * 4
+    by_scene = {" ".join(row[:-8]): {} for row in lane_rows}
+    for row in lane_rows:
+        by_scene[" ".join(row[:-8])][row[-8]] = row
+    for name, pair in by_scene.items():
+        off, on = float(pair["False"][-3]), float(pair["True"][-3])
+        assert on >= off, name
+        assert float(pair["False"][-2]) == 0.0  # without them no step picks a lane change
+        assert float(pair["True"][-1]) == 0.0  # the same forecasts and plan head either way
+    traffic = [pair for name, pair in by_scene.items() if "traffic" in name]
+    assert any(float(pair["True"][-3]) > float(pair["False"][-3]) for pair in traffic)
     assert "Synth14 model stage" in out and "trimmed / padded" in out
     rows = {line.split()[0] + " " + line.split()[1]: line for line in stages.splitlines() if line.strip()}
     assert "traffic 10" in rows and "traffic 40" in rows
@@ -80,7 +96,7 @@ def test_planner_bench_adds_recorded_log_frames_with_the_recorded_log_gate(capsy
     assert len(set(steps)) == 4 and steps == sorted(steps)  # four frames spread over the scenario
     planner_bench.main(
         ["--runs", "1", "--warmup", "0", "--synth14-runs", "1", "--types", "changing_lane", "--thread-runs", "0"]
-        + ["--precision-runs", "0", "--data", str(fixture)]
+        + ["--precision-runs", "0", "--lane-change-runs", "0", "--data", str(fixture)]
     )
     out = capsys.readouterr().out
     assert f"gate {tuple(SHIPPED_CHECKPOINT_REALLOG_THRESHOLDS)}" in out

@@ -18,8 +18,14 @@ Then the forward in bfloat16 autocast (``PlannerConfig(precision="bf16")``) agai
 alternated step by step on the same scenes (``--precision-runs`` rounds; 0 skips it): model stage and whole step
 medians, their ratios, and how far the bf16 planner's plan-head candidate lies from float32's.
 
+Then the step with the lane-change proposals against the step without, alternated the same way
+(``--lane-change-runs`` rounds; 0 skips it): the medians and ratios, the candidates scored and the share of steps
+that picked a lane change.
+
 ``--data PATH ...`` adds four frames, spread evenly over the first scenario, of each recorded log to the scenes, and
-the synth14 preset becomes the recorded-log preset (its gate calibrated on recorded frames).
+the synth14 preset becomes the recorded-log preset (its gate calibrated on recorded frames). ``--lane-changes`` turns
+on the lane-change proposals (``ProposalConfig.lane_changes``: up to ten more candidates where a route lane lies beside
+the ego's; off in the presets).
 
 Then the model stage on Synth14 scenes (seed 0, log step 50 of each type, or ``--types``), with the model's padding
 trim (the default) and without, alternated step by step: ``traffic_scene`` fills every input slot, Synth14 frames
@@ -43,6 +49,7 @@ import torch
 from nuplan_te_planner.model import GameFormer
 from nuplan_te_planner.model.checkpoint import RANDOM_WEIGHTS
 from nuplan_te_planner.planner import (
+    LANE_CHANGE_SOURCE,
     PLAN_STAGES,
     SHIPPED_CHECKPOINT_OPTIONS,
     SHIPPED_CHECKPOINT_REALLOG_OPTIONS,
@@ -223,52 +230,62 @@ def thread_rows(checkpoint, config: PlannerConfig, runs: int) -> Dict[str, Dict[
         torch.set_num_threads(threads_before)
 
 
-def bench_precision(
+def bench_alternated(
     scenes: Dict[str, Scene], planners: Dict[str, TEPlanner], runs: int
 ) -> Dict[str, Dict[str, Dict[str, List[float]]]]:
-    """Per scene, per precision: the model stage's and the step's milliseconds of ``runs`` steps, the planners
-    alternated step by step, and (``plan_gap_m``) the largest distance [m] of each step's plan-head candidate from
+    """Per scene, per planner variant: the model stage's and the step's milliseconds of ``runs`` steps, the planners
+    alternated step by step (the same load on the machine for each), how many candidates each step scored, whether
+    it picked a lane change, and (``plan_gap_m``) the largest distance [m] of each step's plan-head candidate from
     the first planner's."""
-    samples = {name: {p: {"model": [], "total": [], "plan_gap_m": []} for p in planners} for name in scenes}
+    samples = {
+        name: {v: {"model": [], "total": [], "candidates": [], "lane_change": [], "plan_gap_m": []} for v in planners}
+        for name in scenes
+    }
     for name, scene in scenes.items():
         for planner in planners.values():
             planner.plan(scene)  # warm-up
         for _ in range(runs):
             plans = {}
-            for precision, planner in planners.items():
+            for variant, planner in planners.items():
                 report = planner.plan(scene).report
-                samples[name][precision]["model"].append(report.timings_ms["model"])
-                samples[name][precision]["total"].append(report.timings_ms["total"])
+                row = samples[name][variant]
+                row["model"].append(report.timings_ms["model"])
+                row["total"].append(report.timings_ms["total"])
                 sources = report.candidate_sources
-                plans[precision] = (
+                row["candidates"].append(float(len(sources)))
+                picked = sources[report.chosen] if 0 <= report.chosen < len(sources) else None
+                row["lane_change"].append(float(picked == LANE_CHANGE_SOURCE))
+                plans[variant] = (
                     report.candidate_poses[sources.index("planner_plan")] if "planner_plan" in sources else None
                 )
             first = next(iter(plans.values()))
-            for precision, plan in plans.items():
+            for variant, plan in plans.items():
                 gap = np.nan if plan is None or first is None else float(np.abs(plan[:, :2] - first[:, :2]).max())
-                samples[name][precision]["plan_gap_m"].append(gap)
+                samples[name][variant]["plan_gap_m"].append(gap)
     return samples
 
 
-def format_precision(samples: Dict[str, Dict[str, Dict[str, List[float]]]]) -> str:
-    """Model and step medians [ms] per precision, each precision's ratio to the first, and the plan gap."""
+def format_alternated(samples: Dict[str, Dict[str, Dict[str, List[float]]]], title: str) -> str:
+    """Model and step medians [ms] per variant (column ``title``), each variant's ratio to the first, the median
+    number of candidates, the share of steps that picked a lane change, and the plan gap."""
     median = statistics.median
-    precisions = list(next(iter(samples.values())))
-    base = precisions[0]
+    variants = list(next(iter(samples.values())))
+    base = variants[0]
     w = _name_width(samples)
     lines = [
-        f"{'scene (agents/lanes)':>{w}} {'precision':>9} {'model':>8} {'step':>8} {'model x':>8} {'step x':>8} "
-        f"{'plan gap m':>10}"
+        f"{'scene (agents/lanes)':>{w}} {title:>12} {'model':>8} {'step':>8} {'model x':>8} {'step x':>8} "
+        f"{'candidates':>10} {'lane chg':>8} {'plan gap m':>10}"
     ]
     for name, rows in samples.items():
-        for precision in precisions:
-            row = rows[precision]
+        for variant in variants:
+            row = rows[variant]
             model, step = median(row["model"]), median(row["total"])
             model_x = model / median(rows[base]["model"])
             step_x = step / median(rows[base]["total"])
             gap = max(row["plan_gap_m"])
             lines.append(
-                f"{name:>{w}} {precision:>9} {model:8.1f} {step:8.1f} {model_x:8.2f} {step_x:8.2f} {gap:10.3f}"
+                f"{name:>{w}} {variant:>12} {model:8.1f} {step:8.1f} {model_x:8.2f} {step_x:8.2f} "
+                f"{median(row['candidates']):10.0f} {statistics.mean(row['lane_change']):8.2f} {gap:10.3f}"
             )
     return "\n".join(lines)
 
@@ -319,6 +336,17 @@ def main(argv=None) -> None:
         help="recorded logs (ScenarioNet / CommonRoad files or folders): four frames of each file's first scenario "
         "join the scenes, with the recorded-log preset's gate",
     )
+    parser.add_argument(
+        "--lane-change-runs",
+        type=int,
+        default=5,
+        help="rounds of the table of the step with lane-change proposals against without (0: skip it)",
+    )
+    parser.add_argument(
+        "--lane-changes",
+        action="store_true",
+        help="the centre-line proposals change into route lanes beside the ego's (ProposalConfig.lane_changes)",
+    )
     args = parser.parse_args(argv)
     logging.getLogger("nuplan_te_planner").setLevel(logging.ERROR)
     torch.set_num_threads(args.threads)
@@ -328,6 +356,8 @@ def main(argv=None) -> None:
         config = PlannerConfig(**options)
     else:
         config = PlannerConfig()
+    if args.lane_changes:
+        config = replace(config, proposals=replace(config.proposals, lane_changes=True))
     planner = (
         TEPlanner(GameFormer().eval(), config=config)
         if args.checkpoint == RANDOM_WEIGHTS
@@ -337,7 +367,7 @@ def main(argv=None) -> None:
     print(
         f"planner step, {weights}, preset {args.preset}: gate {config.thresholds}, sources "
         f"{config.candidate_sources}, forecasts {config.forecast_mode}, hybrid {config.hybrid_horizon_s}, "
-        f"torch threads {args.threads}, {args.runs} rounds\n"
+        f"lane changes {config.proposals.lane_changes}, torch threads {args.threads}, {args.runs} rounds\n"
     )
     scenes = bench_scenes()
     if args.data:
@@ -356,7 +386,15 @@ def main(argv=None) -> None:
         planners = {p: TEPlanner(planner.model, config=replace(config, precision=p)) for p in ("32", "bf16")}
         native = "native" if has_native_bf16(torch.device("cpu")) else "emulated (no AVX512-BF16 / AMX)"
         print(f"\nbfloat16 autocast against float32, cpu bf16 {native}, {args.precision_runs} alternated rounds:\n")
-        print(format_precision(bench_precision(scenes, planners, args.precision_runs)))
+        print(format_alternated(bench_alternated(scenes, planners, args.precision_runs), "precision"))
+    if args.lane_change_runs > 0:
+        proposals = config.proposals
+        planners = {
+            f"{on}": TEPlanner(planner.model, config=replace(config, proposals=replace(proposals, lane_changes=on)))
+            for on in (proposals.lane_changes, not proposals.lane_changes)
+        }
+        print(f"\nlane-change proposals (ProposalConfig.lane_changes), {args.lane_change_runs} alternated rounds:\n")
+        print(format_alternated(bench_alternated(scenes, planners, args.lane_change_runs), "lane changes"))
     from nuplan_te_planner.scenarios.families import FAMILIES
 
     types = args.types or sorted(FAMILIES)
