@@ -59,18 +59,18 @@ def test_planner_bench_times_every_stage_on_sparse_and_dense_scenes_and_the_trim
     # the preset's proposals (no lane changes) first, then with them: the same model, more candidates on the
     # three-lane road of the traffic scenes
     lane_rows = [line.split() for line in lane_change_table.splitlines() if line.strip()]
-    lane_rows = [row for row in lane_rows if len(row) > 8 and row[-8] in ("False", "True")]
-    assert [row[-8] for row in lane_rows] == ["False", "True"] * 4
+    lane_rows = [row for row in lane_rows if len(row) > 8 and row[-8] in ("off", "on")]
+    assert [row[-8] for row in lane_rows] == ["off", "on"] * 4
     by_scene = {" ".join(row[:-8]): {} for row in lane_rows}
     for row in lane_rows:
         by_scene[" ".join(row[:-8])][row[-8]] = row
     for name, pair in by_scene.items():
-        off, on = float(pair["False"][-3]), float(pair["True"][-3])
+        off, on = float(pair["off"][-3]), float(pair["on"][-3])
         assert on >= off, name
-        assert float(pair["False"][-2]) == 0.0  # without them no step picks a lane change
-        assert float(pair["True"][-1]) == 0.0  # the same forecasts and plan head either way
+        assert float(pair["off"][-2]) == 0.0  # without them no step picks a lane change
+        assert float(pair["on"][-1]) == 0.0  # the same forecasts and plan head either way
     traffic = [pair for name, pair in by_scene.items() if "traffic" in name]
-    assert any(float(pair["True"][-3]) > float(pair["False"][-3]) for pair in traffic)
+    assert any(float(pair["on"][-3]) > float(pair["off"][-3]) for pair in traffic)
     assert "Synth14 model stage" in out and "trimmed / padded" in out
     rows = {line.split()[0] + " " + line.split()[1]: line for line in stages.splitlines() if line.strip()}
     assert "traffic 10" in rows and "traffic 40" in rows

@@ -390,7 +390,9 @@ def main(argv=None) -> None:
     if args.lane_change_runs > 0:
         proposals = config.proposals
         planners = {
-            f"{on}": TEPlanner(planner.model, config=replace(config, proposals=replace(proposals, lane_changes=on)))
+            ("on" if on else "off"): TEPlanner(
+                planner.model, config=replace(config, proposals=replace(proposals, lane_changes=on))
+            )
             for on in (proposals.lane_changes, not proposals.lane_changes)
         }
         print(f"\nlane-change proposals (ProposalConfig.lane_changes), {args.lane_change_runs} alternated rounds:\n")
