@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from nuplan_te_planner.angles import wrap_angle
+from nuplan_te_planner.arrays import single_threaded_blas
 from nuplan_te_planner.control import (
     PACIFICA,
     BicycleConfig,
@@ -386,6 +387,15 @@ class TEPlanner:
 
     # ------------------------------------------------------------------------------------------------ step
     def plan(self, scene: Scene) -> PlanResult:
+        """One planner step on ``scene``: the trajectory (rear axle, global frame) and the step's report.
+
+        numpy's BLAS runs on one thread throughout (:func:`~nuplan_te_planner.arrays.single_threaded_blas`), so that
+        the step returns the same numbers in every process and at every thread count; torch keeps its threads.
+        """
+        with single_threaded_blas():
+            return self._plan(scene)
+
+    def _plan(self, scene: Scene) -> PlanResult:
         cfg = self.config
         start = time.perf_counter()
         report = PlanReport()

@@ -71,6 +71,22 @@ def test_the_step_in_a_child_process_equals_the_step_in_process():
     assert not child.alive
 
 
+def test_the_step_returns_the_same_numbers_at_any_blas_thread_count(monkeypatch):
+    # processes that start with other BLAS thread counts (nuPlan's workers set OPENBLAS_NUM_THREADS=1) must plan the
+    # same bits: multi-threaded LAPACK gave the tracker's cached fit operator 1e-12 apart, and the scores with it
+    spec = PlannerSpec(resolve_checkpoint(None), PlannerConfig(**SHIPPED_CHECKPOINT_OPTIONS), torch_threads=1)
+    scene = traffic_scene(10, seed=3)
+    results = []
+    for threads in ("1", "2"):
+        monkeypatch.setenv("OPENBLAS_NUM_THREADS", threads)
+        child = StepProcess(spec)
+        try:
+            results.append(child.plan(scene))
+        finally:
+            child.close()
+    assert_same_result(results[1], results[0])
+
+
 def test_a_child_that_cannot_build_its_planner_says_why(tmp_path):
     missing = tmp_path / "no_such_checkpoint.pth"
     with pytest.raises(FileNotFoundError, match="no_such_checkpoint.pth"):

@@ -28,10 +28,9 @@ from functools import lru_cache
 from typing import Tuple
 
 import numpy as np
-from threadpoolctl import ThreadpoolController
 
 from nuplan_te_planner.angles import principal_value
-from nuplan_te_planner.arrays import clamp
+from nuplan_te_planner.arrays import clamp, single_threaded_blas
 from nuplan_te_planner.control.vehicle import PACIFICA, VehicleParameters
 
 
@@ -117,8 +116,9 @@ def _fit_matrices(num_displacements: int, dt: float, jerk_penalty: float) -> Tup
         idx = np.arange(m - 2)
         jerk[idx, idx + 1] = -1.0
         jerk[idx, idx + 2] = 1.0
-    normal = lower.T @ lower + jerk_penalty * jerk.T @ jerk
-    operator = np.linalg.pinv(normal) @ lower.T
+    with single_threaded_blas():  # cached for the process: its bits must not depend on the caller's BLAS threads
+        normal = lower.T @ lower + jerk_penalty * jerk.T @ jerk
+        operator = np.linalg.pinv(normal) @ lower.T
     lower.setflags(write=False)
     operator.setflags(write=False)
     return lower, operator
@@ -140,6 +140,13 @@ def fit_velocity_curvature_profiles(
     :param reference_pose: ``(C, N, 3)`` poses sampled at ``config.discretization_time_s``, ``N >= 4``.
     :return: velocity ``(C, N-1)``, acceleration ``(C, N-2)``, curvature ``(C, N-1)``, curvature rate ``(C, N-2)``.
     """
+    with single_threaded_blas():  # one BLAS thread: faster on these small systems, and the same sums every run
+        return _fit_profiles(reference_pose, config)
+
+
+def _fit_profiles(
+    reference_pose: np.ndarray, config: LQRConfig
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     pose = np.asarray(reference_pose, dtype=np.float64)
     if pose.ndim != 3 or pose.shape[2] != 3 or pose.shape[1] < 4:
         raise ValueError(f"reference poses must be (C, N>=4, 3), got {pose.shape}")
@@ -166,24 +173,12 @@ def fit_velocity_curvature_profiles(
     weighted_y = velocity * heading_change
     suffix_y = np.cumsum(weighted_y[:, ::-1], axis=1)[:, ::-1]
     rhs = np.concatenate([dt * suffix_y[:, :1], (dt**2) * suffix_y[:, 1:]], axis=1)
-    with _single_threaded_blas():
-        curvature_solution = np.linalg.solve(normal, rhs[..., None])[..., 0]
+    curvature_solution = np.linalg.solve(normal, rhs[..., None])[..., 0]
     curvature_rate = curvature_solution[:, 1:]
     curvature = curvature_solution[:, :1] + np.concatenate(
         [np.zeros((len(pose), 1)), np.cumsum(curvature_rate * dt, axis=1)], axis=1
     )
     return velocity, acceleration, curvature, curvature_rate
-
-
-@lru_cache(maxsize=1)
-def _blas_controller() -> ThreadpoolController:
-    return ThreadpoolController()
-
-
-def _single_threaded_blas():
-    """A context with one BLAS thread. The batched LU solves of the curvature fit (22 systems of 80) take 2 ms on one
-    thread but 100-130 ms with two under numpy 1.23's OpenBLAS (what nuPlan users run; numpy 2 is unaffected)."""
-    return _blas_controller().limit(limits=1, user_api="blas")
 
 
 @lru_cache(maxsize=8)

@@ -34,6 +34,7 @@ import numpy as np
 import shapely
 from scipy.signal import savgol_filter
 
+from nuplan_te_planner.arrays import single_threaded_blas
 from nuplan_te_planner.control import PACIFICA
 from nuplan_te_planner.reallogs.lane_graph import match_lanes
 from nuplan_te_planner.reallogs.log import DT_S, RecordedLog
@@ -138,7 +139,8 @@ def _smooth(values: np.ndarray, window: int, deriv: int = 0) -> np.ndarray:
     w = min(window, n if n % 2 else n - 1)
     if w < 5:
         return np.gradient(values, DT_S) if deriv else values.copy()
-    return savgol_filter(values, w, 3, deriv=deriv, delta=DT_S, mode="interp")
+    with single_threaded_blas():  # the filter's least-squares fit: the same bits at any BLAS thread count
+        return savgol_filter(values, w, 3, deriv=deriv, delta=DT_S, mode="interp")
 
 
 def ego_log(center_pose: np.ndarray, window: int) -> EgoLog:

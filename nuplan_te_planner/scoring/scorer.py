@@ -48,6 +48,7 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from nuplan_te_planner.angles import principal_value
+from nuplan_te_planner.arrays import single_threaded_blas
 from nuplan_te_planner.control import PACIFICA, Rollout, VehicleParameters
 from nuplan_te_planner.scene import AgentType, EgoHistory
 from nuplan_te_planner.scoring.forecasts import AgentForecasts
@@ -194,7 +195,8 @@ def _savgol_operator(n: int, window: int, order: int, deriv: int, delta: float) 
     window = min(window, n)
     if window <= order:
         return np.zeros((n, n)) if deriv else np.eye(n)
-    operator = savgol_filter(np.eye(n), window_length=window, polyorder=order, deriv=deriv, delta=delta, axis=0)
+    with single_threaded_blas():  # cached for the process: its bits must not depend on the caller's BLAS threads
+        operator = savgol_filter(np.eye(n), window_length=window, polyorder=order, deriv=deriv, delta=delta, axis=0)
     operator.setflags(write=False)
     return operator
 
