@@ -300,6 +300,9 @@ class PlanReport:
     :param candidate_poses: ``(C, 81, 3)`` the candidates (rear axle, global frame), for inspection and pictures.
     :param forecast_tokens: / :param forecast_pose: ``(A, M, T + 1, 3)`` the agents' futures the scorer used.
     :param hybrid_tail: whether the trajectory after ``hybrid_horizon_s`` is the planner head's plan.
+    :param candidate_lane_ids: per candidate, the lane id a lane-change proposal changes into (``""`` otherwise).
+    :param lane_change_lane_id: the lane the chosen candidate changes into (None: it changes none, or a stop):
+        what the next step's ``committed_lane_id`` should be (``ProposalConfig.lane_change_commitment``).
     """
 
     decision: str = "fallback_stop"
@@ -317,6 +320,8 @@ class PlanReport:
     forecast_tokens: Tuple[str, ...] = ()
     forecast_pose: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0, 3)))
     hybrid_tail: bool = False
+    candidate_lane_ids: List[str] = field(default_factory=list)
+    lane_change_lane_id: Optional[str] = None
 
 
 @dataclass(frozen=True)
@@ -386,16 +391,22 @@ class TEPlanner:
             self._forward_model.set_thresholds(thresholds)
 
     # ------------------------------------------------------------------------------------------------ step
-    def plan(self, scene: Scene) -> PlanResult:
+    def plan(self, scene: Scene, committed_lane_id: Optional[str] = None) -> PlanResult:
         """One planner step on ``scene``: the trajectory (rear axle, global frame) and the step's report.
+
+        :param committed_lane_id: the lane a lane change begun at the last step changes into (the last report's
+            ``lane_change_lane_id``; ``ProposalConfig.lane_change_commitment``); the planner keeps no state between
+            steps, so the caller hands it on (None: no lane change under way, e.g. at a scenario's first step).
 
         numpy's BLAS runs on one thread throughout (:func:`~nuplan_te_planner.arrays.single_threaded_blas`), so that
         the step returns the same numbers in every process and at every thread count; torch keeps its threads.
         """
+        if not self.config.proposals.lane_change_commitment:
+            committed_lane_id = None
         with single_threaded_blas():
-            return self._plan(scene)
+            return self._plan(scene, committed_lane_id)
 
-    def _plan(self, scene: Scene) -> PlanResult:
+    def _plan(self, scene: Scene, committed_lane_id: Optional[str]) -> PlanResult:
         cfg = self.config
         start = time.perf_counter()
         report = PlanReport()
@@ -445,8 +456,13 @@ class TEPlanner:
         report.forecast_tokens, report.forecast_pose = forecasts.track_tokens, forecasts.pose
 
         with timed(timings, "candidates"):
-            candidates, sources, prior, plan_pose = self._candidates(scene, outputs, forecasts, scoring_map, steps)
-        trajectory = self._choose(scene, ego_state, times, candidates, sources, prior, forecasts, scoring_map, report)
+            candidates, sources, prior, plan_pose, lane_ids = self._candidates(
+                scene, outputs, forecasts, scoring_map, steps, committed_lane_id
+            )
+        report.candidate_lane_ids = lane_ids
+        trajectory = self._choose(
+            scene, ego_state, times, candidates, sources, prior, forecasts, scoring_map, report, committed_lane_id
+        )
         if cfg.hybrid_horizon_s is not None and report.decision == "scored" and plan_pose is not None:
             learned = PlannedTrajectory.from_poses(times, plan_pose, ego_state.speed_mps)
             if learned.is_finite():
@@ -459,9 +475,10 @@ class TEPlanner:
         report.timings_ms["total"] = (t2 - start) * 1000.0
         return PlanResult(trajectory, report)
 
-    def _candidates(self, scene, outputs, forecasts, scoring_map, steps: int):
+    def _candidates(self, scene, outputs, forecasts, scoring_map, steps: int, committed_lane_id: Optional[str]):
         """The candidate trajectories ``[(n, steps + 1, 3)]`` (rear axle, global frame) of the configured sources,
-        their sources and tie-break priors, and the planner head's plan ``(steps + 1, 3)`` (None without it)."""
+        their sources and tie-break priors, the planner head's plan ``(steps + 1, 3)`` (None without it), and per
+        candidate the lane a lane change changes into (``""`` for the others)."""
         cfg = self.config
         candidates, sources, prior = [], [], []
         anchor = scene.ego.current_pose
@@ -484,14 +501,25 @@ class TEPlanner:
             candidates.append(plan_pose[None])
             sources.append("planner_plan")
             prior.append(np.ones(1))
+        lane_ids = [""] * len(sources)
         if "centerline" in cfg.candidate_sources:
-            rows = centerline_proposal_rows(scene, scoring_map, forecasts, steps, cfg.dt_s, cfg.proposals, cfg.vehicle)
+            rows = centerline_proposal_rows(
+                scene,
+                scoring_map,
+                forecasts,
+                steps,
+                cfg.dt_s,
+                cfg.proposals,
+                cfg.vehicle,
+                committed_lane_id=committed_lane_id,
+            )
             if rows is not None:
-                proposals, lane_change = rows
+                proposals, lane_change, target_lane = rows
                 candidates.append(proposals)
                 sources += np.where(lane_change, LANE_CHANGE_SOURCE, "centerline").tolist()
                 prior.append(np.zeros(len(proposals)))
-        return candidates, sources, prior, plan_pose
+                lane_ids += [str(lane) for lane in target_lane]
+        return candidates, sources, prior, plan_pose, lane_ids
 
     def _note(self, report: PlanReport, message: str) -> None:
         logger.warning(message)
@@ -537,7 +565,9 @@ class TEPlanner:
             "plan": plan_np,
         }, features
 
-    def _choose(self, scene, ego_state, times, candidates, sources, prior, forecasts, scoring_map, report):
+    def _choose(
+        self, scene, ego_state, times, candidates, sources, prior, forecasts, scoring_map, report, committed_lane_id
+    ):
         cfg = self.config
         steps = len(times) - 1
         report.candidate_sources = list(sources)
@@ -563,12 +593,14 @@ class TEPlanner:
             )
         total = np.where(finite, np.nan_to_num(scores.total, nan=0.0), -1.0)
         report.scores = scores
-        # the best total (a lane change's less its cost), ties (to SCORE_TIE_TOLERANCE: rounding noise, e.g. of
+        # the best total less the cost of a change of plan, ties (to SCORE_TIE_TOLERANCE: rounding noise, e.g. of
         # UTM-scale coordinates) broken by the model's prior, then by candidate order
-        ranked = total - np.where(np.asarray(sources) == LANE_CHANGE_SOURCE, cfg.proposals.lane_change_cost, 0.0)
+        continuing = scoring_map.lanes_following(committed_lane_id)
+        ranked = total - cfg.proposals.lane_change_cost * _changes_plan(report.candidate_lane_ids, continuing)
         tied = ranked >= ranked.max() - SCORE_TIE_TOLERANCE
         best = int(np.lexsort((-report.candidate_prior, ~tied))[0])
         report.chosen = best
+        report.lane_change_lane_id = report.candidate_lane_ids[best] or None
         collides_soon = scores.time_to_at_fault_collision_s[best] <= cfg.emergency_time_s
         if total[best] <= cfg.min_total_score:
             self._note(report, "every candidate scores 0; stopping")
@@ -594,6 +626,7 @@ class TEPlanner:
         straight ahead otherwise; ``hard`` (a collision ahead) with ``stop_for_tracker``: :func:`tracked_stop`."""
         report.decision = decision
         report.chosen = -1
+        report.lane_change_lane_id = None  # a stop ends a lane change under way
         speed0 = max(ego_state.speed_mps, 0.0)
         decel = self.config.braking_deceleration_mps2
         if hard and self.config.stop_for_tracker:
@@ -615,6 +648,18 @@ class TEPlanner:
         return PlannedTrajectory(
             times, pose, speed, accel, np.concatenate([np.diff(np.unwrap(pose[:, 2])) / np.diff(t), [0.0]])
         )
+
+
+def _changes_plan(candidate_lane_ids: List[str], continuing_lane_ids: Tuple[str, ...]) -> np.ndarray:
+    """``(C,)`` 1.0 for the candidates that change the plan (each pays ``ProposalConfig.lane_change_cost``), 0.0 for
+    the others: without a lane change under way (no lane in ``continuing_lane_ids``, the lane of the one begun and
+    its next segments, is proposed), those that start one; with one, those that do not go on into its lane
+    (staying, turning back or the other side)."""
+    lanes = np.asarray(candidate_lane_ids, dtype=object)
+    goes_on = np.isin(lanes, np.array(continuing_lane_ids, dtype=object)) & (lanes != "")
+    if goes_on.any():
+        return (~goes_on).astype(np.float64)
+    return (lanes != "").astype(np.float64)
 
 
 def braking_profile(

@@ -178,14 +178,15 @@ class StepProcess:
             raise StepProcessError(f"the planner step raised in the step process:\n{payload}")
         return payload
 
-    def plan(self, scene, thresholds: Any = SPEC_THRESHOLDS):
+    def plan(self, scene, thresholds: Any = SPEC_THRESHOLDS, committed_lane_id: Optional[str] = None):
         """:meth:`TEPlanner.plan <nuplan_te_planner.planner.TEPlanner.plan>` in the child with these gate
-        thresholds (None: gate off; default: the spec's). Several planners may share a child (one per thread), so
-        each step names its thresholds; the child switches only when they change."""
+        thresholds (None: gate off; default: the spec's) and the lane of a lane change under way. Several planners
+        may share a child (one per thread), so each step names both; the child switches thresholds only when they
+        change and keeps nothing else between steps."""
         if thresholds is SPEC_THRESHOLDS:
             thresholds = self.spec.config.thresholds
         self.set_thresholds(thresholds)
-        return self._call(("plan", scene))
+        return self._call(("plan", (scene, committed_lane_id)))
 
     def set_thresholds(self, thresholds: Optional[Sequence[float]]) -> None:
         """Change the child planner's gate thresholds (None: gate off); nothing to send when they are the same."""
@@ -254,7 +255,7 @@ def _serve(commands: IO[bytes], answers: IO[bytes]) -> int:
             return 0
         try:
             if kind == "plan":
-                answer = planner.plan(payload)
+                answer = planner.plan(*payload)
             elif kind == "thresholds":
                 answer = planner.set_thresholds(payload)
             else:

@@ -15,7 +15,13 @@ from nuplan_te_planner.runner.planners import TEPlannerAdapter
 from nuplan_te_planner.runner.simulation import run
 from nuplan_te_planner.scenarios.families import generate
 from nuplan_te_planner.scene import AgentsHistory
-from nuplan_te_planner.scoring import ProposalConfig, ScoringMap, centerline_proposals, constant_velocity_forecasts
+from nuplan_te_planner.scoring import (
+    ProposalConfig,
+    ScoringMap,
+    centerline_proposal_rows,
+    centerline_proposals,
+    constant_velocity_forecasts,
+)
 
 DT = 0.1
 STEPS = 80
@@ -34,17 +40,22 @@ def test_the_lane_beside_the_egos_is_found_on_its_side(scenario):
     pose = scene.ego.current_pose
     scoring_map = ScoringMap(scene)
     # the ego starts in the right lane: the left one, 3.5 m to the left, and nothing to the right
-    assert scoring_map.lanes_beside_route_offsets_m(pose[:2], RANGE, MAX_HEADING) == pytest.approx([LANE_WIDTH_M])
+    offsets, lane_ids = scoring_map.lanes_beside_route(pose[:2], RANGE, MAX_HEADING)
+    assert offsets == pytest.approx([LANE_WIDTH_M])
+    right_lane = scoring_map.lanes.ids[scoring_map.route_path.lane_index[0]]
+    assert len(lane_ids) == 1 and lane_ids[0] != right_lane
     # from the left lane (the same pose moved 3.5 m left), the right one is beside it
     left = pose + np.array([-np.sin(pose[2]), np.cos(pose[2]), 0.0]) * LANE_WIDTH_M
     moved = replace(scene.ego, pose=scene.ego.pose + (left - pose)[None])
-    beside = ScoringMap(replace(scene, ego=moved)).lanes_beside_route_offsets_m(left[:2], RANGE, MAX_HEADING)
-    assert beside == pytest.approx([-LANE_WIDTH_M])
+    from_left = ScoringMap(replace(scene, ego=moved))
+    offsets, back = from_left.lanes_beside_route(left[:2], RANGE, MAX_HEADING)
+    assert offsets == pytest.approx([-LANE_WIDTH_M])
+    assert back == (right_lane,) and from_left.lanes.ids[from_left.route_path.lane_index[0]] == lane_ids[0]
     # a range that excludes the lane's width finds none; nor do lanes that are not on the route
-    assert len(scoring_map.lanes_beside_route_offsets_m(pose[:2], (4.0, 5.0), MAX_HEADING)) == 0
+    assert scoring_map.lanes_beside_route(pose[:2], (4.0, 5.0), MAX_HEADING)[1] == ()
     lanes = replace(scene.map.lanes, on_route=np.zeros_like(scene.map.lanes.on_route))
     off_route = ScoringMap(replace(scene, map=replace(scene.map, lanes=lanes)))
-    assert len(off_route.lanes_beside_route_offsets_m(pose[:2], RANGE, MAX_HEADING)) == 0
+    assert off_route.lanes_beside_route(pose[:2], RANGE, MAX_HEADING)[1] == ()
 
 
 def test_lane_change_proposals_end_in_the_lane_beside_and_leave_the_grid_as_it_was(scenario):
@@ -111,3 +122,61 @@ def test_a_lane_change_is_picked_only_where_it_beats_staying_by_its_cost(scenari
         best_change = report.scores.total[sources == LANE_CHANGE_SOURCE].max()
         best_stay = report.scores.total[sources == "centerline"].max()
         assert (best_change - best_stay > 0.02) == (frame is scene)
+
+
+def _moved_left(scene, metres: float):
+    """``scene`` with the ego's whole history shifted ``metres`` to its left (its heading kept)."""
+    pose = scene.ego.current_pose
+    shift = np.array([-np.sin(pose[2]), np.cos(pose[2]), 0.0]) * metres
+    return replace(scene, ego=replace(scene.ego, pose=scene.ego.pose + shift[None]))
+
+
+def test_a_begun_lane_change_goes_on_where_a_fresh_decision_turns_back(scenario):
+    """On an empty road, 1 m into a lane change to the left (the rear axle still in the right lane): staying and
+    changing score within centimetres, so a fresh decision keeps the lane the rear axle is in (changing costs 0.02)
+    and the ego turns back; with the lane change committed (the last step's ``lane_change_lane_id``) it goes on
+    into the left lane, and the report names that lane for the next step."""
+    options = {**SHIPPED_CHECKPOINT_OPTIONS, "candidate_sources": ("centerline",), "precision": "32"}
+    model = load_gameformer(resolve_checkpoint(None))
+    scene = scenario.scene(scenario.start_step)
+    scene = _moved_left(replace(scene, agents=AgentsHistory.empty(len(scene.ego.time_s))), 1.0)
+    left_lane = ScoringMap(scene).lanes_beside_route(scene.ego.current_pose[:2], RANGE, MAX_HEADING)[1][0]
+    config = replace(PlannerConfig(**options), proposals=ProposalConfig(lane_changes=True))
+    planner = TEPlanner(model, config=config)
+    fresh = planner.plan(scene).report
+    assert fresh.candidate_sources[fresh.chosen] == "centerline" and fresh.lane_change_lane_id is None
+    committed = planner.plan(scene, left_lane).report
+    assert committed.candidate_sources[committed.chosen] == LANE_CHANGE_SOURCE
+    assert committed.lane_change_lane_id == left_lane
+    np.testing.assert_array_equal(committed.scores.total, fresh.scores.total)  # the same candidates, scored alike
+    # a lane change begun into the segment before goes on into this one (the lanes are cut along the road)
+    scoring_map = ScoringMap(scene)
+    follows = scoring_map.lanes_following
+    before = [lane for lane in scoring_map.lanes.ids if lane != left_lane and left_lane in follows(lane, 1)]
+    assert before, "the map's left lane has a segment before the one beside the ego"
+    from_before = planner.plan(scene, before[0]).report
+    assert from_before.chosen == committed.chosen and from_before.lane_change_lane_id == left_lane
+    # a lane id that is not proposed (e.g. a lane change already done) commits to nothing; nor does the option off
+    assert planner.plan(scene, "no such lane").report.chosen == fresh.chosen
+    off = replace(config, proposals=replace(config.proposals, lane_change_commitment=False))
+    assert TEPlanner(model, config=off).plan(scene, left_lane).report.chosen == fresh.chosen
+
+
+def test_no_lane_change_starts_below_the_minimum_speed_but_a_begun_one_goes_on(scenario):
+    scene = scenario.scene(scenario.start_step)
+    scoring_map = ScoringMap(scene)
+    forecasts = constant_velocity_forecasts(scene, STEPS, DT)
+    left_lane = scoring_map.lanes_beside_route(scene.ego.current_pose[:2], RANGE, MAX_HEADING)[1][0]
+    speed = float(scene.ego.velocity_body[-1, 0])
+    assert speed > 3.0
+    for min_speed, committed, lane_changes in (
+        (0.0, None, True),
+        (speed + 1.0, None, False),
+        (speed + 1.0, left_lane, True),
+    ):
+        config = ProposalConfig(lane_changes=True, lane_change_min_speed_mps=min_speed)
+        rows = centerline_proposal_rows(scene, scoring_map, forecasts, STEPS, DT, config, committed_lane_id=committed)
+        _, lane_change, target_lane = rows
+        assert lane_change.any() == lane_changes
+        assert set(target_lane[lane_change]) == ({left_lane} if lane_changes else set())
+        assert (target_lane[~lane_change] == "").all()

@@ -98,7 +98,10 @@ def capture_calls(scenes: Sequence[object], options: Dict[str, object]) -> Tuple
 
     def recorder(function: Callable, name: str) -> Callable:
         def record(*args, **kwargs):
-            calls[name].append((args, kwargs))
+            # centerline_proposals (what is compared) takes no lane of a lane change under way; these single steps
+            # have none (None), and revisions before it have no such argument
+            recorded = {k: v for k, v in kwargs.items() if not (k == "committed_lane_id" and v is None)}
+            calls[name].append((args, recorded))
             return function(*args, **kwargs)
 
         return record

@@ -261,11 +261,15 @@ class TEGameFormerPlanner(AbstractPlanner):
         )
         self._route_pending = self.repair_route
         self.route_repair = None
+        self.last_report = None  # no lane change under way at the scenario's start
 
     def compute_planner_trajectory(self, current_input: PlannerInput) -> AbstractTrajectory:
         if (self._planner is None and self._spec is None) or self._scenes is None:
             raise RuntimeError("TEGameFormerPlanner.initialize() must be called before compute_planner_trajectory()")
         ego_state, _ = current_input.history.current_state
+        # the lane a lane change begun at the last step changes into; a step that ends in a fallback ends it
+        committed = None if self.last_report is None else self.last_report.lane_change_lane_id
+        self.last_report = None
         if self._route_pending:
             self._route_pending = False
             self._repair_route(ego_state)
@@ -279,12 +283,12 @@ class TEGameFormerPlanner(AbstractPlanner):
             )
             return self._stopping_trajectory(ego_state)
         if self._spec is None:
-            result = self._planner.plan(scene)
+            result = self._planner.plan(scene, committed)
         else:
             if self._child is None or not self._child.alive:  # unpickled, or died at an earlier step
                 self._child = thread_step_process(self._spec)
             try:
-                result = self._child.plan(scene, self.config.thresholds)
+                result = self._child.plan(scene, self.config.thresholds, committed)
             except StepProcessDied:  # the simulation must go on: a fresh child serves the next step
                 logger.exception(
                     "te_gameformer: the step process died at iteration %d; stopping", current_input.iteration.index

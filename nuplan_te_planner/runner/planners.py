@@ -111,8 +111,12 @@ class TEPlannerAdapter(RunnerPlanner):
         torch.manual_seed(seed)  # only random weights draw from it
         return cls(TEPlanner(checkpoint_path=checkpoint, config=config or PlannerConfig()))
 
+    def initialize(self, scenario: Scenario) -> None:
+        self.last_report = None  # no lane change under way at a scenario's start
+
     def plan(self, scene: Scene, step: int) -> PlannedTrajectory:
-        result = self.planner.plan(scene)
+        committed = None if self.last_report is None else self.last_report.lane_change_lane_id
+        result = self.planner.plan(scene, committed)
         self.last_report = result.report
         return result.trajectory
 

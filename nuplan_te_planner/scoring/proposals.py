@@ -49,7 +49,7 @@ class ProposalConfig:
     offset_settle_min_m: float = 10.0
     #: Lane changes: one more row of the grid's speed fractions at the lateral offset of each route lane beside the
     #: ego's (the nearest each side: same direction, its centre line ``lane_change_offset_range_m`` to the side,
-    #: :meth:`~nuplan_te_planner.scoring.scene_map.ScoringMap.lanes_beside_route_offsets_m`), blended in over the
+    #: :meth:`~nuplan_te_planner.scoring.scene_map.ScoringMap.lanes_beside_route`), blended in over the
     #: distance covered in ``lane_change_settle_s`` at the current speed (at least ``lane_change_settle_min_m``),
     #: behind the leaders of that lane's corridor. PDM-Closed has none: its grid stays within 1 m of the route
     #: path, so an ego behind a slow vehicle follows it to the end of the scenario whatever the lane beside it
@@ -64,6 +64,16 @@ class ProposalConfig:
     #: lane change must gain about 6% of progress over the best candidate that stays (progress weighs 5 of 16), so
     #: that the ego does not weave between lanes for centimetres of progress.
     lane_change_cost: float = 0.02
+    #: A begun lane change is kept (the planner's ``committed_lane_id``: the lane the last step's pick changed
+    #: into): while a lane change into that lane is proposed, it pays no ``lane_change_cost`` and every other
+    #: candidate pays it instead, so that turning back (or to the other side) must gain as much as starting did.
+    #: Without it the cost holds the ego in the lane its rear axle is in, so that a lane change that won one step
+    #: was turned back from at the next before the ego crossed the line and the ego drove between two lanes
+    #: (docs/design.md). False: every step decides afresh.
+    lane_change_commitment: bool = True
+    #: No lane change starts below this speed [m/s] (one begun goes on): lane-change rows that won single steps
+    #: at 1-3 m/s in queues, where a gap beside is a gap for a moment only.
+    lane_change_min_speed_mps: float = 3.0
     corridor_margin_m: float = 0.5
     #: One more proposal, on the route path itself (offset 0), that brakes to a standstill at this rate [m/s^2]
     #: (harder where a leader asks for it); None: PDM-Closed's grid alone. PDM-Closed's slowest proposal drives on
@@ -113,8 +123,15 @@ def centerline_proposal_rows(
     dt: float,
     config: ProposalConfig = ProposalConfig(),
     vehicle: VehicleParameters = PACIFICA,
-) -> Optional[Tuple[np.ndarray, np.ndarray]]:
-    """:func:`centerline_proposals` and ``(P,)`` bool, which of them change lanes; None without a route path."""
+    committed_lane_id: Optional[str] = None,
+) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`centerline_proposals` and ``(P,)`` bool, which of them change lanes, and ``(P,)`` the lane id each
+    changes into (``""`` for those that do not); None without a route path.
+
+    :param committed_lane_id: the lane a lane change begun at an earlier step changes into: its rows (or those of
+        the lane's next segments, :meth:`~nuplan_te_planner.scoring.scene_map.ScoringMap.lanes_following`) are
+        proposed below ``lane_change_min_speed_mps`` too.
+    """
     path = scoring_map.route_path
     if path is None:
         return None
@@ -128,15 +145,22 @@ def centerline_proposal_rows(
     if not np.isfinite(limit) or limit <= 0:
         limit = config.default_speed_limit_mps
     row_offsets = np.asarray(config.lateral_offsets_m, dtype=np.float64)
-    lane_change_offsets = np.zeros(0)
+    lane_change_offsets, lane_change_ids = np.zeros(0), np.zeros(0, dtype=object)
     if config.lane_changes:
-        lane_change_offsets = scoring_map.lanes_beside_route_offsets_m(
+        beside_m, beside_ids = scoring_map.lanes_beside_route(
             ego[:2], config.lane_change_offset_range_m, np.deg2rad(config.lane_change_max_heading_deg)
         )
+        beside_ids = np.array(beside_ids, dtype=object)
+        # below the speed a lane change may start at, only the begun one's lane (or the next segment of it) stays
+        continuing = np.isin(beside_ids, np.array(scoring_map.lanes_following(committed_lane_id), dtype=object))
+        keep = (speed0 >= config.lane_change_min_speed_mps) | continuing
+        lane_change_offsets, lane_change_ids = beside_m[keep], beside_ids[keep]
     row_offsets = np.concatenate([row_offsets, lane_change_offsets])
+    row_lanes = np.concatenate([np.full(len(config.lateral_offsets_m), "", dtype=object), lane_change_ids])
     offsets = np.repeat(row_offsets, len(config.speed_fractions))
     targets = np.tile(np.asarray(config.speed_fractions, dtype=np.float64), len(row_offsets)) * limit
-    lane_change = np.repeat(np.arange(len(row_offsets)) >= len(config.lateral_offsets_m), len(config.speed_fractions))
+    target_lane = np.repeat(row_lanes, len(config.speed_fractions))
+    lane_change = target_lane != ""
     stopping = np.zeros(len(offsets), dtype=bool)
     if config.stop_deceleration_mps2 is not None:
         offsets, targets = np.append(offsets, 0.0), np.append(targets, 0.0)
@@ -151,6 +175,7 @@ def centerline_proposal_rows(
         stopping = np.append(stopping, False)
     p = len(offsets)
     lane_change = np.concatenate([lane_change, np.zeros(p - len(lane_change), dtype=bool)])
+    target_lane = np.concatenate([target_lane, np.full(p - len(target_lane), "", dtype=object)])
 
     # Leaders: agents ahead inside each proposal's corridor, and red lights on the path.
     front = s0 + vehicle.front_length_m
@@ -258,7 +283,7 @@ def centerline_proposal_rows(
     xy = xy + lateral_at(s_hist.T).T[..., None] * normal
     xy[:, 0] = ego[:2]
     yaw = headings_from_positions(xy, np.full(p, ego[2]), min_step_m=0.02)
-    return np.concatenate([xy, yaw[..., None]], axis=-1), lane_change
+    return np.concatenate([xy, yaw[..., None]], axis=-1), lane_change, target_lane
 
 
 def _curve_speed_cap(path: ReferencePath, s0: float, reach_m: float, config: ProposalConfig):

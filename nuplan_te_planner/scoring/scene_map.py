@@ -500,25 +500,25 @@ class ScoringMap:
         order = np.lexsort((offset, ~containing[candidates], ~self.lanes.on_route[candidates]))
         return int(candidates[order[0]])
 
-    def lanes_beside_route_offsets_m(
+    def lanes_beside_route(
         self, point_xy: np.ndarray, offset_range_m: Tuple[float, float], max_heading_rad: float, abeam_m: float = 2.0
-    ) -> np.ndarray:
-        """Signed lateral offsets [m, left positive] from the route path, at the ego, of the centre lines of the
-        route lanes beside the path's own: lanes (not connectors) on the route, not on the path, whose closest
-        centre-line point to the ego's rear axle ``point_xy`` (global) lies within ``abeam_m`` of the
-        ego's arc along the path (beside it, not ahead or behind), ``offset_range_m`` (min, max) to the side, and
-        heading within ``max_heading_rad`` of the path's there (the same direction). At most one each side, the
-        nearest; ``(0,)`` to ``(2,)``, the left one first. Empty without a route path."""
+    ) -> Tuple[np.ndarray, Tuple[str, ...]]:
+        """The route lanes beside the route path's own: their centre lines' signed lateral offsets [m, left
+        positive] from the path at the ego, and their lane ids. Lanes (not connectors) on the route, not on the
+        path, whose closest centre-line point to the ego's rear axle ``point_xy`` (global) lies within ``abeam_m``
+        of the ego's arc along the path (beside it, not ahead or behind), ``offset_range_m`` (min, max) to the
+        side, and heading within ``max_heading_rad`` of the path's there (the same direction). At most one each
+        side, the nearest; ``(0,)`` to ``(2,)`` offsets, the left one first. Empty without a route path."""
         path = self.route_path
         if path is None or self.num_lanes == 0:
-            return np.zeros(0)
+            return np.zeros(0), ()
         low, high = offset_range_m
         point = np.asarray(point_xy, dtype=np.float64).reshape(-1)[:2]
         near = shapely.distance(self.centerline_lines, shapely.Point(point[0], point[1])) <= high + abeam_m
         candidates = np.flatnonzero(near & self.lanes.on_route & ~self.lanes.is_connector)
         candidates = candidates[~np.isin(candidates, path.lane_index)]
         if len(candidates) == 0:
-            return np.zeros(0)
+            return np.zeros(0), ()
         points = np.repeat(point[None], len(candidates), 0)
         s_lane = self.arc_length_on_lanes(points, candidates)
         nearest = shapely.get_coordinates(shapely.line_interpolate_point(self.centerline_lines[candidates], s_lane))
@@ -532,8 +532,25 @@ class ScoringMap:
             & (np.abs(d) <= high)
             & (np.abs(principal_value(lane_heading - path_heading)) <= max_heading_rad)
         )
-        left, right = d[beside & (d > 0)], d[beside & (d < 0)]
-        return np.array(([left.min()] if len(left) else []) + ([right.max()] if len(right) else []))
+        chosen = []
+        for side in (beside & (d > 0), beside & (d < 0)):  # the left lane, then the right one
+            if side.any():
+                index = np.flatnonzero(side)
+                chosen.append(int(index[np.argmin(np.abs(d[index]))]))
+        return d[chosen], tuple(str(self.lanes.ids[candidates[k]]) for k in chosen)
+
+    def lanes_following(self, lane_id: Optional[str], hops: int = 2) -> Tuple[str, ...]:
+        """The ids of lane ``lane_id`` and of the lanes that follow it within ``hops`` successor links (a lane
+        beside the ego is cut into segments along the road: a lane change begun into one goes on into the next);
+        ``()`` for None or an id the map does not hold."""
+        position = {str(k): i for i, k in enumerate(self.lanes.ids)} if lane_id is not None else {}
+        if lane_id not in position:
+            return ()
+        reached, frontier = {position[lane_id]}, [position[lane_id]]
+        for _ in range(hops):
+            frontier = [int(j) for i in frontier for j in self.successors[i] if int(j) not in reached]
+            reached.update(frontier)
+        return tuple(str(self.lanes.ids[i]) for i in sorted(reached))
 
     def _route_path(self, scene: Scene) -> Optional[ReferencePath]:
         start = self._start_lane(scene)
