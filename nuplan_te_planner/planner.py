@@ -514,9 +514,9 @@ class TEPlanner:
                 committed_lane_id=committed_lane_id,
             )
             if rows is not None:
-                proposals, lane_change, target_lane = rows
+                proposals, target_lane = rows
                 candidates.append(proposals)
-                sources += np.where(lane_change, LANE_CHANGE_SOURCE, "centerline").tolist()
+                sources += np.where(target_lane != "", LANE_CHANGE_SOURCE, "centerline").tolist()
                 prior.append(np.zeros(len(proposals)))
                 lane_ids += [str(lane) for lane in target_lane]
         return candidates, sources, prior, plan_pose, lane_ids

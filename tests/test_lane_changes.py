@@ -176,7 +176,8 @@ def test_no_lane_change_starts_below_the_minimum_speed_but_a_begun_one_goes_on(s
     ):
         config = ProposalConfig(lane_changes=True, lane_change_min_speed_mps=min_speed)
         rows = centerline_proposal_rows(scene, scoring_map, forecasts, STEPS, DT, config, committed_lane_id=committed)
-        _, lane_change, target_lane = rows
-        assert lane_change.any() == lane_changes
-        assert set(target_lane[lane_change]) == ({left_lane} if lane_changes else set())
-        assert (target_lane[~lane_change] == "").all()
+        poses, target_lane = rows
+        assert len(target_lane) == len(poses)
+        # one row of the grid's speeds into the left lane, or none; every other proposal changes no lane
+        assert sorted(set(target_lane)) == (["", left_lane] if lane_changes else [""])
+        assert (target_lane != "").sum() == (len(config.speed_fractions) if lane_changes else 0)

@@ -124,9 +124,9 @@ def centerline_proposal_rows(
     config: ProposalConfig = ProposalConfig(),
     vehicle: VehicleParameters = PACIFICA,
     committed_lane_id: Optional[str] = None,
-) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """:func:`centerline_proposals` and ``(P,)`` bool, which of them change lanes, and ``(P,)`` the lane id each
-    changes into (``""`` for those that do not); None without a route path.
+) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """:func:`centerline_proposals` and ``(P,)`` the lane id each changes into (``""`` for those that change no
+    lane); None without a route path.
 
     :param committed_lane_id: the lane a lane change begun at an earlier step changes into: its rows (or those of
         the lane's next segments, :meth:`~nuplan_te_planner.scoring.scene_map.ScoringMap.lanes_following`) are
@@ -283,7 +283,7 @@ def centerline_proposal_rows(
     xy = xy + lateral_at(s_hist.T).T[..., None] * normal
     xy[:, 0] = ego[:2]
     yaw = headings_from_positions(xy, np.full(p, ego[2]), min_step_m=0.02)
-    return np.concatenate([xy, yaw[..., None]], axis=-1), lane_change, target_lane
+    return np.concatenate([xy, yaw[..., None]], axis=-1), target_lane
 
 
 def _curve_speed_cap(path: ReferencePath, s0: float, reach_m: float, config: ProposalConfig):
